@@ -1,0 +1,107 @@
+"""Checkpoints: one safetensors file holding the weights, the model config, the object set and a
+format version — everything needed to serve without meshes. Loading never unpickles
+(safetensors only), so a checkpoint from an untrusted source cannot run code.
+
+Layout: tensors ``model.<state_dict key>`` and ``objects.<array>``; string metadata
+``crt6d_format`` (= FORMAT_VERSION), ``config`` (ModelConfig JSON), ``objects`` (ids, names,
+symmetry info JSON) and ``extra`` (free JSON: training step, data, metrics).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from safetensors import safe_open
+
+from crt6d.model.config import ModelConfig, get_preset
+from crt6d.model.network import CRT6D, build_model
+from crt6d.model.objects import ObjectSet
+
+FORMAT_VERSION = "1"
+_ASSETS = Path(__file__).resolve().parent / "assets"
+
+
+def default_checkpoint_path() -> Path:
+    """The bundled default model (8 LM-O objects)."""
+    return _ASSETS / "default.safetensors"
+
+
+@dataclasses.dataclass
+class Loaded:
+    model: CRT6D
+    config: ModelConfig
+    objects: ObjectSet
+    meta: dict
+
+
+def save_checkpoint(path: str | Path, model: CRT6D, config: ModelConfig, objects: ObjectSet,
+                    extra: dict | None = None, half: bool = False) -> Path:
+    """Write a checkpoint atomically (tmp file + rename). ``half`` stores float weights as bf16."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tensors = {}
+    for k, v in model.state_dict().items():
+        v = v.detach().cpu()
+        if half and v.is_floating_point() and k not in ("keypoints", "diameters"):
+            v = v.to(torch.bfloat16)
+        tensors[f"model.{k}"] = v.clone().contiguous()
+    obj_meta, arrays = objects.to_dict()
+    for k, a in arrays.items():
+        tensors[f"objects.{k}"] = torch.from_numpy(a.copy())
+    meta = {"crt6d_format": FORMAT_VERSION, "config": config.model_dump_json(),
+            "objects": json.dumps(obj_meta), "extra": json.dumps(extra or {})}
+    tmp = path.with_name(path.name + ".tmp")
+    save_file(tensors, str(tmp), metadata=meta)
+    os.replace(tmp, path)
+    return path
+
+
+def read_metadata(path: str | Path) -> dict:
+    """The string metadata of a checkpoint, without loading tensors."""
+    with safe_open(str(path), framework="pt") as f:
+        return dict(f.metadata() or {})
+
+
+def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> Loaded:
+    """Load a checkpoint into an eval-mode model on ``device``."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"checkpoint {path} not found")
+    meta = read_metadata(path)
+    if meta.get("crt6d_format") != FORMAT_VERSION:
+        raise ValueError(f"{path}: unsupported checkpoint format {meta.get('crt6d_format')!r} "
+                         f"(this version reads {FORMAT_VERSION!r})")
+    tensors = load_file(str(path))
+    config = ModelConfig.model_validate_json(meta["config"])
+    arrays = {k[len("objects."):]: v.float().numpy() for k, v in tensors.items() if k.startswith("objects.")}
+    objects = ObjectSet.from_dict(json.loads(meta["objects"]), arrays)
+    config = config.model_copy(update={"pretrained_backbone": None})
+    model = build_model(config, objects)
+    state = {k[len("model."):]: v.float() if v.is_floating_point() else v
+             for k, v in tensors.items() if k.startswith("model.")}
+    model.load_state_dict(state, strict=True)
+    model.to(device).eval()
+    extra = json.loads(meta.get("extra", "{}"))
+    return Loaded(model=model, config=config, objects=objects, meta={"format": meta["crt6d_format"], **extra})
+
+
+def make_random_checkpoint(path: str | Path, preset: str = "cpu", objects: ObjectSet | None = None,
+                           seed: int = 0, **overrides) -> Path:
+    """A random-weight checkpoint (for tests and for serving before a trained model exists).
+
+    ``objects`` defaults to the built-in procedural set with the preset's keypoint count.
+    """
+    config = get_preset(preset, **overrides)
+    if objects is None:
+        from crt6d.model.objects import procedural_object_set
+
+        objects = procedural_object_set(n_keypoints=config.n_keypoints, n_points=500)
+    torch.manual_seed(seed)
+    model = build_model(config, objects)
+    return save_checkpoint(path, model, config, objects, extra={"random_weights": True, "preset": preset})

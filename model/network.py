@@ -1,0 +1,175 @@
+"""CRT-6D: ResNet pyramid -> coarse pose from F3 -> cascade of OSKF-PT refiners.
+
+How one model serves many objects (the paper leaves this open; our design):
+
+* every object has its own K FPS surface keypoints (buffers ``keypoints`` [N,K,3] mm), which the
+  refiners project with the current pose — the main object-specific signal;
+* the initial query Q^0 = per-keypoint learned embedding + learned object embedding + a linear map of
+  the keypoint's 3D position / object diameter, so queries know which object and which surface point
+  they stand for;
+* the coarse MLP adds a learned object embedding to its hidden layer (FiLM-like bias);
+* all weights (backbone, heads, refiners) are shared by all objects; there are no per-class heads.
+
+Pose bookkeeping inside the cascade: the state is (allocentric R, gamma); t comes from gamma by
+back-projection with the full-image K, and R_ego = allo_to_ego(R_allo, t) with that same t. Geometry
+runs in float32 even under autocast. With ``detach_pose`` the pose entering each refiner is detached
+(the query still carries gradients), as in DeepIM/CosyPose-style iterative training.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from crt6d.model import geometry as G
+from crt6d.model.backbone import Backbone
+from crt6d.model.config import ModelConfig
+from crt6d.model.objects import ObjectSet
+from crt6d.model.refiner import OSKFPT
+
+_GZ_MIN = 1e-4
+
+
+@dataclasses.dataclass
+class PoseOutput:
+    """Per-iteration poses for B crops, T = n_iter + 1 (index 0 = coarse or the given initial pose).
+
+    R [B,T,3,3] egocentric model->camera; t [B,T,3] mm; gamma [B,T,3] SITE (see geometry);
+    kp2d [B,T,K,2] projected keypoints in full-image pixels; R_allo [B,T,3,3].
+    sampling_locations / attention_weights (when requested): one entry per refiner,
+    [B,K,H,L,P,2] in normalised crop coordinates and [B,K,H,L,P].
+    """
+
+    R: torch.Tensor
+    t: torch.Tensor
+    gamma: torch.Tensor
+    kp2d: torch.Tensor
+    R_allo: torch.Tensor
+    sampling_locations: list[torch.Tensor] | None = None
+    attention_weights: list[torch.Tensor] | None = None
+
+
+class CoarseHead(nn.Module):
+    """F3 [B,d,h,w] + object -> [B,9] = allocentric rot6d (6) + gamma (3, gamma_z raw)."""
+
+    def __init__(self, d_model: int, channels: int, grid: int, hidden: int, n_objects: int) -> None:
+        super().__init__()
+        self.reduce = nn.Sequential(nn.Conv2d(d_model, channels, 1), nn.GroupNorm(8, channels), nn.ReLU(inplace=True))
+        self.fc1 = nn.Linear(channels * grid * grid, hidden)
+        self.obj = nn.Embedding(n_objects, hidden)
+        self.fc2 = nn.Sequential(nn.ReLU(inplace=True), nn.Linear(hidden, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 9))
+        with torch.no_grad():  # start near identity rotation, centred, gamma_z ~ softplus(0)
+            self.fc2[-1].weight.mul_(0.01)
+            self.fc2[-1].bias.copy_(torch.tensor([1.0, 0, 0, 0, 1.0, 0, 0, 0, 0]))
+
+    def forward(self, f3: torch.Tensor, obj_idx: torch.Tensor) -> torch.Tensor:
+        h = self.fc1(self.reduce(f3).flatten(1)) + self.obj(obj_idx)
+        return self.fc2(h)
+
+
+class CRT6D(nn.Module):
+    def __init__(self, *, backbone: Backbone, coarse: CoarseHead, refiners: list[OSKFPT], keypoints: torch.Tensor,
+                 diameters: torch.Tensor, input_size: int, d_model: int, detach_pose: bool = True) -> None:
+        super().__init__()
+        self.backbone = backbone
+        self.coarse = coarse
+        self.refiners = nn.ModuleList(refiners)
+        self.input_size = int(input_size)
+        self.detach_pose = detach_pose
+        n_obj, k, _ = keypoints.shape
+        self.register_buffer("keypoints", keypoints.float())
+        self.register_buffer("diameters", diameters.float())
+        self.query_kp = nn.Embedding(k, d_model)
+        self.query_obj = nn.Embedding(n_obj, d_model)
+        self.query_xyz = nn.Linear(3, d_model)
+
+    # -- stages ------------------------------------------------------------------------------------
+    def encode(self, images: torch.Tensor) -> list[torch.Tensor]:
+        """images [B,3,s,s] RGB in [0,1] -> pyramid, L maps [B,d,s/4..s/32]."""
+        return self.backbone(images)
+
+    def decode(self, feats: list[torch.Tensor], obj_idx: torch.Tensor, box: torch.Tensor, K: torch.Tensor,
+               init_R: torch.Tensor | None = None, init_t: torch.Tensor | None = None,
+               n_iter: int | None = None, return_attention: bool = False) -> PoseOutput:
+        """Coarse pose (or the given one) and ``n_iter`` refinements. See :meth:`forward`."""
+        s = self.input_size
+        n_iter = len(self.refiners) if n_iter is None else int(n_iter)
+        if not 0 <= n_iter <= len(self.refiners):
+            raise ValueError(f"n_iter must be in [0, {len(self.refiners)}], got {n_iter}")
+        dev = feats[0].device
+        box, K = box.to(dev, torch.float32), K.to(dev, torch.float32)
+        kp3d = self.keypoints[obj_idx]  # [B,K,3]
+        if (init_R is None) != (init_t is None):
+            raise ValueError("init_R and init_t must be given together")
+        if init_R is None:
+            raw = self.coarse(feats[-2] if len(feats) >= 2 else feats[-1], obj_idx).float()
+            R_allo = G.rot6d_to_matrix(raw[:, :6])
+            gamma = torch.cat([raw[:, 6:8], F.softplus(raw[:, 8:9]) + _GZ_MIN], dim=1)
+        else:
+            init_R, init_t = init_R.to(dev, torch.float32), init_t.to(dev, torch.float32)
+            gamma = G.t_to_gamma(init_t, box, K, s)
+            R_allo = G.ego_to_allo(init_R, init_t)
+        Rs, ts, gs, kps, Ras = [], [], [], [], []
+        locs, weights = [], []
+
+        def record(R_allo, gamma):
+            with torch.autocast(dev.type, enabled=False):
+                t = G.gamma_to_t(gamma, box, K, s)
+                R = G.allo_to_ego(R_allo, t)
+                uv = G.project_points(kp3d, R, t, K)
+            Rs.append(R); ts.append(t); gs.append(gamma); kps.append(uv); Ras.append(R_allo)
+            return R, t, uv
+
+        _, _, uv = record(R_allo, gamma)
+        query = (self.query_kp.weight[None] + self.query_obj(obj_idx)[:, None]
+                 + self.query_xyz(kp3d / self.diameters[obj_idx][:, None, None])).to(feats[0].dtype)
+        for i in range(n_iter):
+            if self.detach_pose:
+                R_allo, gamma, uv = R_allo.detach(), gamma.detach(), uv.detach()
+            ref = ((G.image_to_crop(uv, box, s) + 0.5) / s).clamp(-1.0, 2.0)
+            delta, query, loc, w = self.refiners[i](query, ref, feats)
+            delta = delta.float()
+            with torch.autocast(dev.type, enabled=False):
+                R_allo = G.rot6d_to_matrix(delta[:, :6]) @ R_allo
+                gamma = torch.cat([gamma[:, :2] + delta[:, 6:8],
+                                   (gamma[:, 2:3] * (1 + torch.tanh(delta[:, 8:9]))).clamp_min(_GZ_MIN)], dim=1)
+            _, _, uv = record(R_allo, gamma)
+            if return_attention:
+                locs.append(loc.float()); weights.append(w.float())
+        return PoseOutput(
+            R=torch.stack(Rs, 1), t=torch.stack(ts, 1), gamma=torch.stack(gs, 1), kp2d=torch.stack(kps, 1),
+            R_allo=torch.stack(Ras, 1),
+            sampling_locations=locs if return_attention else None,
+            attention_weights=weights if return_attention else None,
+        )
+
+    def forward(self, images: torch.Tensor, obj_idx: torch.Tensor, box: torch.Tensor, K: torch.Tensor,
+                init_R: torch.Tensor | None = None, init_t: torch.Tensor | None = None,
+                n_iter: int | None = None, return_attention: bool = False) -> PoseOutput:
+        """Estimate and refine the pose of B crops.
+
+        images [B,3,s,s] RGB in [0,1]; obj_idx [B] long (index into the object set, not the BOP id);
+        box [B,3] square crop (cx, cy, side) in full-image px; K [B,3,3] full-image intrinsics;
+        init_R [B,3,3], init_t [B,3] mm: optional initial poses (refine-only, iteration 0 = them);
+        n_iter: refinement steps (default: all refiners). Returns :class:`PoseOutput` with T = n_iter+1.
+        """
+        return self.decode(self.encode(images), obj_idx, box, K, init_R, init_t, n_iter, return_attention)
+
+
+def build_model(config: ModelConfig, objects: ObjectSet) -> CRT6D:
+    """The only place that reads a ModelConfig to build the network."""
+    if objects.keypoints.shape[1] != config.n_keypoints:
+        raise ValueError(f"object set has {objects.keypoints.shape[1]} keypoints per object, "
+                         f"config wants {config.n_keypoints}")
+    s = config.input_size
+    backbone = Backbone(config.backbone, config.d_model, config.n_levels, config.pretrained_backbone)
+    grid = s // 16 if config.n_levels >= 2 else s // 32
+    coarse = CoarseHead(config.d_model, config.coarse_channels, grid, config.coarse_hidden, len(objects))
+    refiners = [OSKFPT(config.d_model, config.ffn_dim, config.n_heads, config.n_levels, config.n_points, config.dropout)
+                for _ in range(config.n_refiners)]
+    return CRT6D(backbone=backbone, coarse=coarse, refiners=refiners,
+                 keypoints=torch.from_numpy(objects.keypoints), diameters=torch.from_numpy(objects.diameters),
+                 input_size=s, d_model=config.d_model, detach_pose=config.detach_pose)
