@@ -11,8 +11,8 @@ Order inside a stage, as in the paper:
 3. self-attention over Z~ (+ FFN), -> Q_P; global average pool; MLP -> [dR (6D), dgx, dgy, dgz].
 
 Our choices where the paper is silent: residual + LayerNorm after each attention (DETR practice),
-one FFN after the last self-attention, the last MLP layer initialised so that a stage starts as the
-identity update (dR = I, dgamma = 0), and dR applied to the **allocentric** rotation (the network sees
+one FFN after the last self-attention, the last MLP layer initialised so that a stage starts near the
+identity update (dR ~ I, dgamma ~ 0; tiny random weights, not zeros, so gradients reach every layer), and dR applied to the **allocentric** rotation (the network sees
 an object-centred crop, so its correction is allocentric too; converted back with the updated t).
 """
 
@@ -49,8 +49,8 @@ class OSKFPT(nn.Module):
         self.norm4 = nn.LayerNorm(d_model)
         self.drop = nn.Dropout(dropout)
         self.head = nn.Sequential(nn.Linear(d_model, d_model), nn.ReLU(inplace=True), nn.Linear(d_model, 9))
-        nn.init.zeros_(self.head[-1].weight)
         with torch.no_grad():
+            self.head[-1].weight.normal_(0.0, 1e-3)
             self.head[-1].bias.copy_(torch.tensor([1.0, 0, 0, 0, 1.0, 0, 0, 0, 0]))
 
     def forward(self, query: torch.Tensor, ref_points: torch.Tensor, features: list[torch.Tensor]):
