@@ -1,0 +1,422 @@
+"""PoseService: the transport-agnostic core that REST and gRPC both call.
+
+It owns the engine, the batcher, the decode thread pool, the metrics and readiness:
+
+* ``estimate(request, transport)``: validate -> decode + crop (thread pool) -> batcher (model thread) ->
+  :class:`EstimateResult`; every failure is a :class:`~crt6d.service.errors.ServiceError` from the one
+  error table, which the transports convert;
+* readiness: not ready until :meth:`start` has loaded and warmed the model through the batcher; on
+  :meth:`drain` it turns not-ready first (listeners, e.g. gRPC health, are told), refuses new requests
+  with :class:`Draining` and waits for in-flight requests.
+
+Validation order: options, camera, detection count, then per detection obj_id, bbox numbers, initial
+pose; then the image (bytes, pixels, decoding) and the bboxes against the image size.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from crt6d.service.batcher import Batcher
+from crt6d.service.config import ServiceConfig
+from crt6d.service.engine import Engine, decode_image
+from crt6d.service.errors import (
+    DeadlineExceeded,
+    Draining,
+    InvalidBBox,
+    InvalidCamera,
+    InvalidOption,
+    InvalidPose,
+    NotReady,
+    ObjectNotFound,
+    ServiceError,
+    TooManyDetections,
+    mapping_for,
+)
+from crt6d.service.metrics import ServiceMetrics
+from crt6d.service.schemas import (
+    CameraInput,
+    CropJob,
+    CropResult,
+    DetectionInput,
+    EstimateOptions,
+    EstimateRequest,
+    EstimateResult,
+    ModelInfo,
+    ObjectInfo,
+    PoseResult,
+    Timing,
+    TraceStep,
+)
+
+log = logging.getLogger(__name__)
+
+
+# ---------------------------------------------------------------------------------------------- validation
+def _finite_list(values, n: int, field: str, exc: type[ServiceError], what: str) -> np.ndarray:
+    try:
+        arr = np.asarray(list(values) if values is not None else [], dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise exc(f"must be {n} numbers ({what})", field=field) from None
+    if arr.size != n:
+        raise exc(f"must be {n} numbers ({what}), got {arr.size}", field=field)
+    if not np.all(np.isfinite(arr)):
+        raise exc(f"must be finite numbers ({what}), got {arr.tolist()}", field=field)
+    return arr
+
+
+def validate_camera(camera: CameraInput | None) -> np.ndarray:
+    """-> K [3,3] float64."""
+    if camera is None:
+        raise InvalidCamera("camera intrinsics are required (fx, fy, cx, cy or K)", field="camera")
+    if camera.K is not None and len(camera.K) > 0:
+        K = _finite_list(camera.K, 9, "camera.K", InvalidCamera, "row-major 3x3").reshape(3, 3)
+        if K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise InvalidCamera(f"focal lengths K[0], K[4] must be > 0, got {K[0, 0]}, {K[1, 1]}", field="camera.K")
+        if not np.allclose(K[2], [0.0, 0.0, 1.0], atol=1e-6) or abs(K[1, 0]) > 1e-9:
+            raise InvalidCamera(f"must be a pinhole matrix with last row 0 0 1, got {K.tolist()}", field="camera.K")
+        return K
+    values = {}
+    for name in ("fx", "fy", "cx", "cy"):
+        v = getattr(camera, name)
+        if v is None:
+            raise InvalidCamera("is required (or give K)", field=f"camera.{name}")
+        try:
+            v = float(v)
+        except (TypeError, ValueError):
+            raise InvalidCamera(f"must be a number, got {v!r}", field=f"camera.{name}") from None
+        if not math.isfinite(v):
+            raise InvalidCamera(f"must be finite, got {v}", field=f"camera.{name}")
+        if name in ("fx", "fy") and v <= 0:
+            raise InvalidCamera(f"must be > 0, got {v}", field=f"camera.{name}")
+        values[name] = v
+    return np.array([[values["fx"], 0.0, values["cx"]], [0.0, values["fy"], values["cy"]], [0.0, 0.0, 1.0]])
+
+
+def validate_iterations(options: EstimateOptions, max_iterations: int) -> int:
+    if options.iterations is None:
+        return max_iterations
+    it = options.iterations
+    if isinstance(it, bool) or not isinstance(it, (int, np.integer)) or not 0 <= int(it) <= max_iterations:
+        raise InvalidOption(f"must be an integer in [0, {max_iterations}], got {it!r}", field="options.iterations")
+    return int(it)
+
+
+def validate_pose(pose, field: str, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    """-> (R [3,3], t [3]) or raises InvalidPose naming ``field.R`` / ``field.t``."""
+    R = _finite_list(pose.R, 9, f"{field}.R", InvalidPose, "row-major rotation").reshape(3, 3)
+    err = np.abs(R.T @ R - np.eye(3)).max()
+    if err > tolerance or np.linalg.det(R) <= 0:
+        raise InvalidPose(
+            f"is not a rotation matrix (max |R^T R - I| = {err:.2g}, det = {np.linalg.det(R):.3g}, "
+            f"tolerance {tolerance:g})",
+            field=f"{field}.R",
+        )
+    t = _finite_list(pose.t, 3, f"{field}.t", InvalidPose, "translation in mm")
+    if t[2] <= 0:
+        raise InvalidPose(f"tz must be > 0 (object in front of the camera), got {t[2]}", field=f"{field}.t")
+    return R, t
+
+
+def validate_bbox(bbox, field: str) -> np.ndarray:
+    b = _finite_list(bbox, 4, field, InvalidBBox, "[x, y, w, h] px")
+    if b[2] <= 0 or b[3] <= 0:
+        raise InvalidBBox(f"is empty: width and height must be > 0, got {b.tolist()}", field=field)
+    return b
+
+
+def check_bbox_in_image(b: np.ndarray, width: int, height: int, field: str) -> None:
+    x, y, w, h = b
+    if x + w <= 0 or y + h <= 0 or x >= width or y >= height:
+        raise InvalidBBox(f"{b.tolist()} lies outside the {width}x{height} image", field=field)
+
+
+class _Parsed:
+    """A request after the image-independent validation."""
+
+    __slots__ = ("K", "n_iter", "obj_idx", "bboxes", "scores", "init", "deadline")
+
+    def __init__(self, K, n_iter, obj_idx, bboxes, scores, init, deadline):
+        self.K, self.n_iter, self.obj_idx, self.bboxes = K, n_iter, obj_idx, bboxes
+        self.scores, self.init, self.deadline = scores, init, deadline
+
+
+# -------------------------------------------------------------------------------------------------- service
+class PoseService:
+    def __init__(self, engine: Engine, config: ServiceConfig, *, metrics: ServiceMetrics | None = None) -> None:
+        self.engine = engine
+        self.config = config
+        self.metrics = metrics if metrics is not None else ServiceMetrics()
+        self.max_iterations = (
+            engine.n_refiners if config.max_iterations is None else min(config.max_iterations, engine.n_refiners)
+        )
+        self.batcher = Batcher(
+            self._run_batch,
+            max_batch_size=config.max_batch_size,
+            max_delay_s=config.max_delay_ms / 1000.0,
+            max_queue=config.max_queue,
+            metrics=self.metrics,
+        )
+        self._pool = ThreadPoolExecutor(config.decode_workers, thread_name_prefix="crt6d-decode")
+        self._ready = False
+        self._draining = False
+        self._inflight = 0
+        self._idle: asyncio.Event | None = None
+        self._listeners: list[Callable[[bool], None]] = []
+        info = engine.info
+        self.metrics.set_model_info(
+            {
+                "preset": info.preset, "input_size": info.input_size, "n_refiners": info.n_refiners,
+                "checkpoint": info.checkpoint, "checkpoint_sha256": info.checkpoint_sha256[:16],
+                "device": info.device, "precision": info.precision, "random_weights": info.random_weights,
+                "n_objects": len(engine.objects.obj_ids),
+            }
+        )
+
+    # -------------------------------------------------------------------------------------- lifecycle
+    @property
+    def ready(self) -> bool:
+        return self._ready and not self._draining
+
+    @property
+    def draining(self) -> bool:
+        return self._draining
+
+    @property
+    def model_info(self) -> ModelInfo:
+        return self.engine.info
+
+    @property
+    def inflight(self) -> int:
+        return self._inflight
+
+    def add_readiness_listener(self, callback: Callable[[bool], None]) -> None:
+        """``callback(serving)`` now and on every readiness change (called on the event loop)."""
+        self._listeners.append(callback)
+        callback(self.ready)
+
+    def _notify(self) -> None:
+        for cb in self._listeners:
+            try:
+                cb(self.ready)
+            except Exception:  # a listener must not break the service
+                log.exception("readiness listener failed")
+
+    async def start(self) -> None:
+        """Start the model thread, warm the model up through the batcher, then turn ready."""
+        self._idle = asyncio.Event()
+        self.batcher.start()
+        if self.config.warmup:
+            t0 = time.monotonic()
+            await self._warmup()
+            log.info("warm-up done in %.2f s", time.monotonic() - t0)
+        self._ready = True
+        self._notify()
+
+    async def _warmup(self) -> None:
+        s = self.engine.input_size
+        crop = np.full((s, s, 3), 127, np.uint8)
+        K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+        box = np.array([320.0, 240.0, 200.0])
+        n = self.config.max_batch_size
+        for size in sorted({1, n}):
+            jobs = [
+                CropJob(crop=crop, obj_idx=0, box=box, K=K, n_iter=self.max_iterations,
+                        init_R=np.eye(3) if i % 2 else None, init_t=np.array([0, 0, 800.0]) if i % 2 else None)
+                for i in range(size)
+            ]
+            await asyncio.gather(*self.batcher.submit(jobs))
+
+    async def drain(self, grace_s: float) -> bool:
+        """Turn not-ready, refuse new work, wait up to ``grace_s`` for in-flight requests. True if all done."""
+        self._draining = True
+        self._notify()
+        if self._inflight == 0:
+            return True
+        assert self._idle is not None
+        self._idle.clear()
+        try:
+            await asyncio.wait_for(self._idle.wait(), timeout=grace_s)
+            return True
+        except asyncio.TimeoutError:
+            log.warning("grace period over with %d requests in flight", self._inflight)
+            return False
+
+    async def close(self) -> None:
+        self._ready = False
+        await asyncio.to_thread(self.batcher.stop, 5.0)
+        self._pool.shutdown(wait=False, cancel_futures=True)
+
+    # ------------------------------------------------------------------------------------------ queries
+    def list_objects(self) -> list[ObjectInfo]:
+        return self.engine.object_infos()
+
+    # --------------------------------------------------------------------------------------- accounting
+    def record(self, transport: str, error: BaseException | None, started: float) -> None:
+        """Count one finished request (transports call this for errors raised before :meth:`estimate`)."""
+        code = "OK" if error is None else mapping_for(error).code_name
+        self.metrics.observe_request(transport, code, time.monotonic() - started)
+        if error is not None:
+            self.metrics.rejected.labels(reason=mapping_for(error).reason).inc()
+
+    # ----------------------------------------------------------------------------------------- estimate
+    async def estimate(self, request: EstimateRequest, transport: str = "internal") -> EstimateResult:
+        started = time.monotonic()
+        try:
+            result = await self._estimate(request, started)
+        except asyncio.CancelledError:
+            self.metrics.observe_request(transport, "CANCELLED", time.monotonic() - started)
+            raise
+        except ServiceError as exc:
+            self.record(transport, exc, started)
+            raise
+        except Exception as exc:
+            log.exception("estimate failed")
+            self.record(transport, exc, started)
+            raise
+        self.record(transport, None, started)
+        return result
+
+    async def _estimate(self, request: EstimateRequest, started: float) -> EstimateResult:
+        if self._draining:
+            raise Draining("server is shutting down")
+        if not self._ready:
+            raise NotReady("model is loading")
+        self._inflight += 1
+        self.metrics.inflight.set(self._inflight)
+        try:
+            return await self._run(request, started)
+        finally:
+            self._inflight -= 1
+            self.metrics.inflight.set(self._inflight)
+            if self._inflight == 0 and self._idle is not None:
+                self._idle.set()
+
+    def _parse(self, request: EstimateRequest, started: float) -> _Parsed:
+        cfg = self.config
+        opts = request.options or EstimateOptions()
+        n_iter = validate_iterations(opts, self.max_iterations)
+        budgets = []
+        if opts.deadline_ms is not None:
+            d = opts.deadline_ms
+            if isinstance(d, bool) or not isinstance(d, (int, float)) or not math.isfinite(d) or d <= 0:
+                raise InvalidOption(f"must be a positive number of milliseconds, got {d!r}", field="options.deadline_ms")
+            if d > cfg.max_deadline_ms:
+                raise InvalidOption(f"must be <= {cfg.max_deadline_ms:g} ms, got {d}", field="options.deadline_ms")
+            budgets.append(d / 1000.0)
+        if request.transport_deadline_s is not None:
+            budgets.append(request.transport_deadline_s)
+        if not budgets and cfg.default_deadline_ms is not None:
+            budgets.append(cfg.default_deadline_ms / 1000.0)
+        deadline = started + min(budgets) if budgets else None
+        K = validate_camera(request.camera)
+        dets: list[DetectionInput] = list(request.detections or [])
+        if len(dets) > cfg.max_detections:
+            raise TooManyDetections(f"{len(dets)} detections exceed the limit of {cfg.max_detections}", field="detections")
+        obj_idx, bboxes, scores, init = [], [], [], []
+        for i, det in enumerate(dets):
+            f = f"detections[{i}]"
+            idx = self.engine.object_index(det.obj_id) if isinstance(det.obj_id, (int, np.integer)) else None
+            if idx is None:
+                known = ", ".join(str(o) for o in self.engine.objects.obj_ids)
+                raise ObjectNotFound(f"unknown obj_id {det.obj_id!r} (known: {known})", field=f"{f}.obj_id")
+            obj_idx.append(idx)
+            bboxes.append(validate_bbox(det.bbox, f"{f}.bbox"))
+            score = 1.0 if det.score is None else det.score
+            if not isinstance(score, (int, float)) or not math.isfinite(score):
+                raise InvalidOption(f"must be a finite number, got {score!r}", field=f"{f}.score")
+            scores.append(float(score))
+            init.append(
+                None if det.initial_pose is None
+                else validate_pose(det.initial_pose, f"{f}.initial_pose", cfg.rotation_tolerance)
+            )
+        return _Parsed(K, n_iter, obj_idx, np.array(bboxes).reshape(-1, 4), scores, init, deadline)
+
+    def _prepare(self, request: EstimateRequest, parsed: _Parsed) -> tuple[list[np.ndarray], np.ndarray]:
+        """Decode thread: image -> validated bboxes -> crops."""
+        cfg = self.config
+        image = decode_image(request.image, max_bytes=cfg.max_image_bytes, max_pixels=cfg.max_image_pixels)
+        h, w = image.shape[:2]
+        for i, b in enumerate(parsed.bboxes):
+            check_bbox_in_image(b, w, h, f"detections[{i}].bbox")
+        return self.engine.make_crops(image, parsed.bboxes)
+
+    async def _run(self, request: EstimateRequest, started: float) -> EstimateResult:
+        opts = request.options or EstimateOptions()
+        parsed = self._parse(request, started)
+        loop = asyncio.get_running_loop()
+        crops, boxes = await loop.run_in_executor(self._pool, self._prepare, request, parsed)
+        decoded = time.monotonic()
+        self.metrics.observe_stage("decode", decoded - started)
+        results: list[CropResult] = []
+        if crops:
+            if parsed.deadline is not None and decoded >= parsed.deadline:
+                raise DeadlineExceeded("deadline expired before the model could run")
+            jobs = [
+                CropJob(
+                    crop=crops[i], obj_idx=parsed.obj_idx[i], box=boxes[i], K=parsed.K, n_iter=parsed.n_iter,
+                    init_R=None if parsed.init[i] is None else parsed.init[i][0],
+                    init_t=None if parsed.init[i] is None else parsed.init[i][1],
+                    keypoints=opts.trace and opts.trace_keypoints, deadline=parsed.deadline,
+                )
+                for i in range(len(crops))
+            ]
+            futures = self.batcher.submit(jobs)
+            timeout = None if parsed.deadline is None else max(0.0, parsed.deadline - time.monotonic())
+            try:
+                results = await asyncio.wait_for(asyncio.gather(*futures), timeout=timeout)
+            except asyncio.TimeoutError:
+                raise DeadlineExceeded("deadline expired while waiting for the model") from None
+            finally:
+                for fut in futures:
+                    fut.cancel()  # no-op when done; drops still-queued crops otherwise
+        finished = time.monotonic()
+        self.metrics.observe_stage("total", finished - started)
+        poses = [self._pose(request.detections[i], parsed, i, r, opts) for i, r in enumerate(results)]
+        timing = Timing(
+            decode_ms=(decoded - started) * 1e3,
+            queue_ms=max((r.queue_s for r in results), default=0.0) * 1e3,
+            compute_ms=max((r.compute_s for r in results), default=0.0) * 1e3,
+            total_ms=(finished - started) * 1e3,
+        )
+        return EstimateResult(
+            poses=poses, timing=timing, model=self.engine.info,
+            request_id=request.request_id, frame_id=request.frame_id,
+        )
+
+    @staticmethod
+    def _pose(det: DetectionInput, parsed: _Parsed, i: int, r: CropResult, opts: EstimateOptions) -> PoseResult:
+        trace = None
+        if opts.trace:
+            trace = [
+                TraceStep(
+                    iteration=k, R=r.R[k].reshape(9).tolist(), t=r.t[k].tolist(),
+                    keypoints=None if r.kp2d is None else r.kp2d[k].tolist(),
+                )
+                for k in range(len(r.R))
+            ]
+        return PoseResult(
+            obj_id=int(det.obj_id), bbox=parsed.bboxes[i].tolist(), R=r.R[-1].reshape(9).tolist(),
+            t=r.t[-1].tolist(), score=parsed.scores[i], iterations_run=len(r.R) - 1, trace=trace,
+        )
+
+    # ------------------------------------------------------------------------------------ model thread
+    def _run_batch(self, jobs: list[CropJob]) -> list[CropResult]:
+        results, timing = self.engine.run_batch(jobs)
+        if not self._ready:  # warm-up batches stay out of the metrics
+            return results
+        m = self.metrics
+        m.batch_size.observe(len(jobs))
+        m.crops.inc(len(jobs))
+        m.observe_stage("backbone", timing.backbone_s)
+        m.observe_stage("refiners", timing.refiners_s)
+        for r in results:
+            m.observe_stage("queue", r.queue_s)
+        return results
