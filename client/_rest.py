@@ -133,6 +133,23 @@ def objects_from_json(body: Mapping[str, Any]) -> ObjectList:
         raise ProtocolError(f"malformed object list: {e!r}") from e
 
 
+def estimate_send_kwargs(req: EstimateRequest, deadline_ms: int | None, multipart: bool) -> dict[str, Any]:
+    """httpx keyword arguments for ``POST /v1/estimate``: a JSON body with the image in base64, or
+    (``multipart``) the raw image file part ``image`` plus a JSON part ``request`` (a third less data)."""
+    body = request_to_json(req, deadline_ms)
+    if not multipart:
+        return {"json": body}
+    import json
+
+    image = base64.b64decode(body.pop("image"))
+    return {
+        "files": {
+            "image": ("image", image, "application/octet-stream"),
+            "request": ("request.json", json.dumps(body).encode(), "application/json"),
+        }
+    }
+
+
 # ----------------------------------------------------------------------------------------- I/O helpers
 def _attempt_timeout(timeout: Timeout, remaining: float | None) -> httpx.Timeout:
     connect = timeout.connect if remaining is None else min(timeout.connect, remaining)
@@ -173,6 +190,10 @@ def _budget(call_timeout: float | None | object, default: Timeout) -> float | No
 _DEFAULT = object()
 
 
+def _deadline_ms(remaining: float | None) -> int | None:
+    return None if remaining is None else max(1, int(remaining * 1000))
+
+
 class _RestBase:
     def __init__(
         self,
@@ -181,6 +202,7 @@ class _RestBase:
         retry: RetryPolicy,
         tls: TLSConfig | None,
         headers: Mapping[str, str] | None,
+        multipart: bool = False,
     ) -> None:
         if not base_url.startswith(("http://", "https://")):
             raise ValueError(f"REST base_url must start with http:// or https://, got {base_url!r}")
@@ -188,6 +210,7 @@ class _RestBase:
         self.timeout = Timeout.coerce(timeout)
         self.retry = retry
         self.tls = tls
+        self.multipart = multipart
         self._headers = {"user-agent": USER_AGENT, **(headers or {})}
 
     def _client_kwargs(self) -> dict[str, Any]:
@@ -199,6 +222,8 @@ class _RestBase:
 
 class RestClient(_RestBase):
     """Synchronous REST client::
+
+    ``multipart=True`` uploads the image as a raw file part instead of base64 JSON.
 
         with RestClient("http://localhost:8080") as c:
             resp = c.estimate(EstimateRequest(image=load_image("img.png"), camera=cam, detections=dets))
@@ -214,9 +239,10 @@ class RestClient(_RestBase):
         tls: TLSConfig | None = None,
         headers: Mapping[str, str] | None = None,
         transport: httpx.BaseTransport | None = None,
+        multipart: bool = False,
         sleep=time.sleep,
     ) -> None:
-        super().__init__(base_url, timeout, retry, tls, headers)
+        super().__init__(base_url, timeout, retry, tls, headers, multipart)
         self._sleep = sleep
         self._http = httpx.Client(transport=transport, **self._client_kwargs())
 
@@ -237,9 +263,9 @@ class RestClient(_RestBase):
         """``POST /v1/estimate``; ``timeout`` (s) bounds the whole call, retries included."""
 
         def attempt(remaining: float | None) -> EstimateResponse:
-            body = request_to_json(request, None if remaining is None else max(1, int(remaining * 1000)))
+            kw = estimate_send_kwargs(request, _deadline_ms(remaining), self.multipart)
             t0 = time.perf_counter()
-            response = self._send("POST", "/v1/estimate", remaining, json=body)
+            response = self._send("POST", "/v1/estimate", remaining, **kw)
             return response_from_json(_json(response), (time.perf_counter() - t0) * 1000.0)
 
         return self._call(attempt, timeout)
@@ -284,9 +310,10 @@ class AsyncRestClient(_RestBase):
         tls: TLSConfig | None = None,
         headers: Mapping[str, str] | None = None,
         transport: httpx.AsyncBaseTransport | None = None,
+        multipart: bool = False,
         sleep=None,
     ) -> None:
-        super().__init__(base_url, timeout, retry, tls, headers)
+        super().__init__(base_url, timeout, retry, tls, headers, multipart)
         self._sleep = sleep
         self._http = httpx.AsyncClient(transport=transport, **self._client_kwargs())
 
@@ -308,9 +335,9 @@ class AsyncRestClient(_RestBase):
         self, request: EstimateRequest, *, timeout: float | None | object = _DEFAULT
     ) -> EstimateResponse:
         async def attempt(remaining: float | None) -> EstimateResponse:
-            body = request_to_json(request, None if remaining is None else max(1, int(remaining * 1000)))
+            kw = estimate_send_kwargs(request, _deadline_ms(remaining), self.multipart)
             t0 = time.perf_counter()
-            response = await self._send("POST", "/v1/estimate", remaining, json=body)
+            response = await self._send("POST", "/v1/estimate", remaining, **kw)
             return response_from_json(_json(response), (time.perf_counter() - t0) * 1000.0)
 
         return await self._call(attempt, timeout)
