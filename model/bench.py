@@ -1,0 +1,133 @@
+"""``crt6d bench-model``: offline network throughput.
+
+For each precision (fp32, bf16 autocast on CPU; fp32, fp16, bf16 on CUDA) and batch size, times the
+backbone (``encode``) and the cascade (``decode`` with 0..N refiners) separately, and prints crops/s
+plus the share of time in the backbone, the coarse head and each refiner (refiner i's time is
+decode(n_iter=i) - decode(n_iter=i-1)). channels_last, inference_mode, random weights (throughput does
+not depend on the weights).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+
+def _timeit(fn, sync, warmup: int, iters: int) -> float:
+    for _ in range(warmup):
+        fn()
+    sync()
+    t0 = time.perf_counter()
+    for _ in range(iters):
+        fn()
+    sync()
+    return (time.perf_counter() - t0) / iters
+
+
+def bench(preset: str = "cpu", batches=(1, 8, 32), device: str = "cpu", precisions=None, warmup: int = 2,
+          iters: int = 5, min_seconds: float = 0.0) -> list[dict]:
+    import torch
+
+    from crt6d.model.config import get_preset
+    from crt6d.model.info import model_stats  # noqa: F401  (same stand-in object set)
+    from crt6d.model.network import build_model
+    from crt6d.model.objects import ObjectSet
+    from crt6d.model.data.mesh import Mesh
+    import numpy as np
+
+    config = get_preset(preset)
+    v = np.array([[x, y, z] for x in (-50, 50) for y in (-50, 50) for z in (-50, 50)], np.float32)
+    f = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    objects = ObjectSet.from_meshes({1: Mesh(v, f)}, {}, n_keypoints=config.n_keypoints, n_points=100)
+    dev = torch.device(device)
+    model = build_model(config, objects).eval().to(dev).to(memory_format=torch.channels_last)
+    if precisions is None:
+        precisions = ["fp32", "bf16"] if dev.type == "cpu" else ["fp32", "fp16", "bf16"]
+    sync = (lambda: torch.cuda.synchronize()) if dev.type == "cuda" else (lambda: None)
+    dtypes = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
+    s = config.input_size
+    rows = []
+    for prec in precisions:
+        for B in batches:
+            imgs = torch.rand(B, 3, s, s, device=dev).contiguous(memory_format=torch.channels_last)
+            K = torch.tensor([[572.0, 0, 320], [0, 572, 240], [0, 0, 1]], device=dev).expand(B, 3, 3)
+            box = torch.tensor([320.0, 240.0, 200.0], device=dev).expand(B, 3)
+            idx = torch.zeros(B, dtype=torch.long, device=dev)
+            ac = dtypes[prec]
+
+            def ctx():
+                return torch.autocast(dev.type, dtype=ac, enabled=ac is not None)
+
+            with torch.inference_mode():
+                with ctx():
+                    feats = model.encode(imgs)
+                n_it = max(iters, 1)
+
+                def enc():
+                    with ctx():
+                        model.encode(imgs)
+
+                t_enc = _timeit(enc, sync, warmup, n_it)
+                if min_seconds and t_enc * n_it < min_seconds:
+                    n_it = max(n_it, int(min_seconds / max(t_enc, 1e-6)))
+                t_dec = []
+                for k in range(config.n_refiners + 1):
+                    def dec(k=k):
+                        with ctx():
+                            model.decode(feats, idx, box, K, n_iter=k)
+                    t_dec.append(_timeit(dec, sync, warmup, n_it))
+
+                def full():
+                    with ctx():
+                        model(imgs, idx, box, K)
+                t_full = _timeit(full, sync, warmup, n_it)
+            refiner = [max(t_dec[k] - t_dec[k - 1], 0.0) for k in range(1, len(t_dec))]
+            total = t_enc + t_dec[-1]
+            rows.append({
+                "precision": prec, "batch": B, "crops_per_s": B / t_full, "ms_per_batch": 1e3 * t_full,
+                "backbone_share": t_enc / total, "coarse_share": t_dec[0] / total,
+                "refiner_shares": [r / total for r in refiner],
+            })
+    return rows
+
+
+def format_table(rows: list[dict], title: str = "") -> str:
+    n_ref = len(rows[0]["refiner_shares"]) if rows else 0
+    head = "| precision | batch | crops/s | ms/batch | backbone | coarse | " + " | ".join(f"refiner {i + 1}" for i in range(n_ref)) + " |"
+    sep = "|" + "---|" * (6 + n_ref)
+    lines = ([title] if title else []) + [head, sep]
+    for r in rows:
+        ref = " | ".join(f"{100 * x:.1f}%" for x in r["refiner_shares"])
+        lines.append(f"| {r['precision']} | {r['batch']} | {r['crops_per_s']:.1f} | {r['ms_per_batch']:.1f} | "
+                     f"{100 * r['backbone_share']:.1f}% | {100 * r['coarse_share']:.1f}% | {ref} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="crt6d bench-model", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--batch", type=int, nargs="+", default=[1, 8, 32])
+    ap.add_argument("--device", default="auto", help="auto, cpu or cuda")
+    ap.add_argument("--precision", nargs="+", default=None, help="fp32 bf16 fp16 (default: per device)")
+    ap.add_argument("--iters", type=int, default=5)
+    ap.add_argument("--warmup", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch default)")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    import platform
+
+    import torch
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device
+    rows = bench(args.preset, args.batch, device, args.precision, args.warmup, args.iters)
+    machine = torch.cuda.get_device_name(0) if device == "cuda" else f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads"
+    if args.json:
+        print(json.dumps({"preset": args.preset, "device": device, "machine": machine, "rows": rows}, indent=2))
+    else:
+        print(format_table(rows, f"crt6d bench-model --preset {args.preset} on {device} ({machine}), torch {torch.__version__}"))
+    return 0

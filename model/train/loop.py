@@ -1,0 +1,294 @@
+"""``crt6d train``: train CRT-6D on BOP-format datasets.
+
+The paper's recipe: the CRT-6D objective (:mod:`.loss`), Ranger (RAdam + Lookahead), lr 1e-4 constant
+then cosine annealing from 85% of training, batch 32 by default, no lower backbone LR; bf16 autocast
+where the hardware supports it (CPUs with AVX512-BF16/AMX, CUDA GPUs with bf16), channels_last.
+
+Run folder ``--out RUN``: ``state.pt`` (weights, optimiser incl. Lookahead slow weights, scheduler,
+step, RNG, config, object set; read back with ``weights_only=True``), ``model.safetensors`` (the
+servable checkpoint, refreshed at every checkpoint), ``log.csv`` (one row per logged step) and
+``config.json``. ``--resume`` continues exactly: the sample stream is a pure function of (seed,
+position) and the position is saved, so an interrupted run and an uninterrupted one see the same
+batches and reach the same weights.
+
+Multi-GPU / multi-node: launch the same command with ``torchrun --nproc-per-node G [--nnodes ...]``;
+each rank takes every WORLD_SIZE-th sample of the one global stream (batch is per rank) and gradients
+are averaged by DistributedDataParallel. Nothing else changes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+
+def _amp_dtype(choice: str, device):
+    import torch
+
+    if choice == "off":
+        return None
+    if choice in ("bf16", "fp16"):
+        return torch.bfloat16 if choice == "bf16" else torch.float16
+    if device.type == "cuda":
+        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+    cap = ""
+    try:
+        cap = open("/proc/cpuinfo").read()
+    except OSError:
+        pass
+    return torch.bfloat16 if ("amx_bf16" in cap or "avx512_bf16" in cap) else None
+
+
+class StreamSampler:
+    """Infinite sample stream: global position p -> EpochSampler index of epoch p // n, slot p % n.
+
+    Rank r of W yields positions r, r + W, ... starting at ``start`` (a global position)."""
+
+    def __init__(self, base, start: int = 0, rank: int = 0, world: int = 1) -> None:
+        self.base, self.start, self.rank, self.world = base, int(start), rank, world
+
+    def __iter__(self):
+        n = self.base.n
+        p = self.start
+        cache_epoch, cache = -1, None
+        while True:
+            if p % self.world == self.rank:
+                e = p // n
+                if e != cache_epoch:
+                    cache_epoch, cache = e, self.base.indices(e)
+                yield int(cache[p % n])
+            p += 1
+
+    def __len__(self) -> int:  # pragma: no cover - infinite
+        return 2 ** 62
+
+
+def build_objects(models: str, n_keypoints: int):
+    from crt6d.model.objects import ObjectSet, procedural_object_set
+
+    if models == "procedural":
+        return procedural_object_set(n_keypoints=n_keypoints)
+    return ObjectSet.from_bop_models(models, n_keypoints=n_keypoints)
+
+
+def _find_models(data_dirs: list[str]) -> str:
+    for d in data_dirs:
+        for cand in (Path(d) / "models", Path(d).parent / "models"):
+            if (cand / "models_info.json").exists() and list(cand.glob("obj_*.ply")):
+                return str(cand)
+    raise SystemExit("crt6d train: no models folder with PLYs next to --data; pass --models DIR or --models procedural")
+
+
+def train(args) -> dict:
+    import numpy as np
+    import torch
+    import torch.distributed as dist
+    from torch.utils.data import DataLoader
+
+    from crt6d.model import geometry as G
+    from crt6d.model.checkpoint import save_checkpoint
+    from crt6d.model.config import ModelConfig, get_preset
+    from crt6d.model.data.bop import BopDataset
+    from crt6d.model.data.dataset import EpochSampler, SampleConfig, TrainSamples, _worker_init
+    from crt6d.model.network import build_model
+    from crt6d.model.objects import ObjectSet
+    from crt6d.model.train.loss import PoseLoss, lambda_at
+    from crt6d.model.train.ranger import Ranger
+
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    if args.device == "auto":
+        device = torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
+    else:
+        device = torch.device(args.device if args.device != "cuda" else f"cuda:{local_rank}")
+    if world > 1:
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+        if device.type == "cuda":
+            torch.cuda.set_device(device)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    state_path = out / "state.pt"
+    state = None
+    if args.resume and state_path.exists():
+        state = torch.load(state_path, map_location="cpu", weights_only=True)
+    elif args.resume and rank == 0:
+        print(f"crt6d train: --resume but no {state_path}; starting fresh", file=sys.stderr)
+
+    if state is not None:
+        config = ModelConfig.model_validate_json(state["config"])
+        obj_meta = json.loads(state["objects_meta"])
+        objects = ObjectSet.from_dict(obj_meta, {k: v.numpy() for k, v in state["objects_arrays"].items()})
+        hp = json.loads(state["hparams"])
+    else:
+        overrides = json.loads(args.override) if args.override else {}
+        config = get_preset(args.preset, **overrides)
+        objects = build_objects(args.models or _find_models(args.data), config.n_keypoints)
+        hp = {"iters": args.iters, "batch": args.batch, "lr": args.lr, "seed": args.seed,
+              "lambda_schedule": args.lambda_schedule, "alpha": args.alpha, "data": args.data,
+              "data_weights": args.data_weights, "amp": args.amp, "preset": args.preset,
+              "min_visib": args.min_visib}
+    iters, batch, seed = hp["iters"], hp["batch"], hp["seed"]
+    if args.iters and state is not None and args.iters != iters:
+        hp["iters"] = iters = args.iters  # allow extending a run (the schedule stretches)
+
+    torch.manual_seed(seed)
+    model = build_model(config, objects).to(device).to(memory_format=torch.channels_last)
+    loss_fn = PoseLoss(objects, alpha=hp["alpha"]).to(device)
+    opt = Ranger(model.parameters(), lr=hp["lr"])
+    anneal_from = int(0.85 * iters)
+
+    def lr_factor(step: int) -> float:
+        if step < anneal_from:
+            return 1.0
+        return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - anneal_from) / max(1, iters - anneal_from))))
+
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_factor)
+    step = 0
+    if state is not None:
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optim"])
+        sched.load_state_dict(state["sched"])
+        step = int(state["step"])
+        torch.set_rng_state(state["rng"])
+    net = model
+    if world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
+                                                        find_unused_parameters=True)
+
+    datasets = [BopDataset(d) for d in hp["data"]]
+    samples = TrainSamples(datasets, objects, SampleConfig(input_size=config.input_size, min_visib_fract=hp["min_visib"]), seed=seed)
+    weights = None
+    if hp.get("data_weights"):
+        d = samples.dataset_index()
+        counts = np.bincount(d, minlength=len(datasets)).astype(np.float64)
+        w = np.asarray(hp["data_weights"], np.float64)
+        weights = w[d] / np.maximum(counts[d], 1.0)
+    base = EpochSampler(len(samples), seed=seed, weights=weights)
+    sampler = StreamSampler(base, start=step * batch * world, rank=rank, world=world)
+    loader = DataLoader(samples, batch_size=batch, sampler=sampler, num_workers=args.workers,
+                        persistent_workers=args.workers > 0, worker_init_fn=_worker_init if args.workers > 0 else None,
+                        prefetch_factor=4 if args.workers > 0 else None, drop_last=True)
+    amp = _amp_dtype(hp["amp"], device)
+    scaler = torch.amp.GradScaler(device.type, enabled=amp is torch.float16)
+
+    if rank == 0:
+        (out / "config.json").write_text(json.dumps({"model": config.model_dump(), "train": hp,
+                                                      "objects": objects.obj_ids}, indent=2))
+    log_path = out / "log.csv"
+    n_t = config.n_refiners + 1
+    fields = (["step", "lr", "lambda", "loss", "crops_per_s"] + [f"L{i}" for i in range(n_t)]
+              + [f"re{i}_deg" for i in range(n_t)] + [f"te{i}_mm" for i in range(n_t)])
+    if rank == 0 and (state is None or not log_path.exists()):
+        with open(log_path, "w", newline="") as f:
+            csv.writer(f).writerow(fields)
+
+    def save(final: bool = False) -> None:
+        if rank != 0:
+            return
+        obj_meta, arrays = objects.to_dict()
+        st = {"model": model.state_dict(), "optim": opt.state_dict(), "sched": sched.state_dict(), "step": step,
+              "rng": torch.get_rng_state(), "config": config.model_dump_json(), "objects_meta": json.dumps(obj_meta),
+              "objects_arrays": {k: torch.from_numpy(v) for k, v in arrays.items()}, "hparams": json.dumps(hp)}
+        tmp = state_path.with_suffix(".tmp")
+        torch.save(st, tmp)
+        os.replace(tmp, state_path)
+        save_checkpoint(out / "model.safetensors", model, config, objects,
+                        extra={"step": step, "iters": iters, "data": hp["data"], "preset": hp["preset"]})
+
+    try:
+        from tqdm import tqdm
+        bar = tqdm(total=iters, initial=step, disable=rank != 0 or args.quiet, dynamic_ncols=True, desc="train")
+    except ImportError:  # pragma: no cover
+        bar = None
+    model.train()
+    it = iter(loader)
+    t_log, n_log = time.perf_counter(), 0
+    last = {}
+    while step < iters:
+        b = next(it)
+        imgs = b["image"].to(device, non_blocking=True).contiguous(memory_format=torch.channels_last)
+        idx, box, K = b["obj_idx"].to(device), b["box"].to(device), b["K"].to(device)
+        R_gt, t_gt, g_gt = b["R"].to(device), b["t"].to(device), b["gamma"].to(device)
+        lam = lambda_at(step, iters, config.n_refiners, hp["lambda_schedule"])
+        with torch.autocast(device.type, dtype=amp or torch.float32, enabled=amp is not None):
+            outp = net(imgs, idx, box, K)
+        loss, parts = loss_fn(outp, R_gt, g_gt, idx, lam)
+        opt.zero_grad(set_to_none=True)
+        scaler.scale(loss).backward()
+        if args.clip > 0:
+            scaler.unscale_(opt)
+            torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip)
+        scaler.step(opt)
+        scaler.update()
+        sched.step()
+        step += 1
+        n_log += imgs.shape[0]
+        if not math.isfinite(float(loss)):
+            raise FloatingPointError(f"loss became {float(loss)} at step {step}")
+        if step % args.log_every == 0 or step == iters:
+            with torch.no_grad():
+                re = G.rotation_angle_deg(outp.R.detach().float(), R_gt[:, None].float()).mean(0)
+                te = (outp.t.detach().float() - t_gt[:, None].float()).norm(dim=-1).mean(0)
+            dt = time.perf_counter() - t_log
+            row = {"step": step, "lr": sched.get_last_lr()[0], "lambda": lam, "loss": float(loss),
+                   "crops_per_s": n_log * world / max(dt, 1e-9)}
+            row.update({f"L{i}": float(parts["L"][i]) for i in range(n_t)})
+            row.update({f"re{i}_deg": float(re[i]) for i in range(n_t)})
+            row.update({f"te{i}_mm": float(te[i]) for i in range(n_t)})
+            last = row
+            t_log, n_log = time.perf_counter(), 0
+            if rank == 0:
+                with open(log_path, "a", newline="") as f:
+                    csv.writer(f).writerow([row[k] for k in fields])
+                if bar is not None:
+                    bar.set_postfix_str(f"loss {row['loss']:.3f} | re " + "/".join(f"{float(x):.0f}" for x in re)
+                                        + "° | te " + "/".join(f"{float(x):.0f}" for x in te) + f" mm | {row['crops_per_s']:.0f} crops/s")
+        if bar is not None:
+            bar.update(1)
+        if step % args.ckpt_every == 0 or step == iters:
+            save()
+    if bar is not None:
+        bar.close()
+    if world > 1:
+        dist.destroy_process_group()
+    return last
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="crt6d train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", action="append", required=True, help="BOP dataset folder (repeatable)")
+    ap.add_argument("--data-weights", type=float, nargs="+", default=None, help="share of each --data in the batches")
+    ap.add_argument("--models", default=None, help="BOP models folder or 'procedural' (default: next to --data)")
+    ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--override", default=None, help="JSON of ModelConfig field overrides")
+    ap.add_argument("--out", required=True, help="run folder")
+    ap.add_argument("--iters", type=int, default=20000)
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--lr", type=float, default=1e-4)
+    ap.add_argument("--alpha", type=float, default=3.0)
+    ap.add_argument("--lambda-schedule", default="paper", choices=["paper", "coarse_first", "constant"])
+    ap.add_argument("--min-visib", type=float, default=0.1)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--device", default="auto")
+    ap.add_argument("--amp", default="auto", choices=["auto", "bf16", "fp16", "off"])
+    ap.add_argument("--clip", type=float, default=10.0, help="gradient-norm clip (0 = off)")
+    ap.add_argument("--ckpt-every", type=int, default=500)
+    ap.add_argument("--log-every", type=int, default=10)
+    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--quiet", action="store_true")
+    args = ap.parse_args(argv)
+    last = train(args)
+    if last:
+        print(json.dumps(last))
+    return 0

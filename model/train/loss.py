@@ -1,0 +1,74 @@
+"""The CRT-6D objective (paper Sec. "Objective Functions").
+
+``L = lambda * L^0 + (1 - lambda) * sum_{i=1..N} L^i``, ``L^i = alpha * L_R^i + L_pos^i``, alpha = 3:
+
+* ``L_R = mean_x || R x - R_gt x ||_1`` over the object's model points x, in **metres** (as GDR-Net;
+  the paper gives no unit), min over the object's symmetry transforms S for symmetric objects
+  (``R_gt (S_R x + S_t)``, NOCS-style), so a pose equivalent under a symmetry costs nothing;
+* ``L_pos = || gamma - gamma_gt ||_1`` (invariant to symmetries).
+
+lambda schedule (``lambda_schedule``): ``"paper"`` (default) is the literal text: lambda = 0 for the
+first 20% of iterations, then (N-1)/N. ``"coarse_first"`` reads the stated reason the other way round
+(lambda = 1 for the first 20%: train the coarse head alone first), then (N-1)/N. ``"constant"``: always
+(N-1)/N.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from crt6d.model.network import PoseOutput
+from crt6d.model.objects import ObjectSet
+
+
+def lambda_at(step: int, total: int, n_refiners: int, schedule: str = "paper", warm_frac: float = 0.2) -> float:
+    late = (n_refiners - 1) / n_refiners if n_refiners > 0 else 1.0
+    if n_refiners == 0:
+        return 1.0
+    if schedule == "constant":
+        return late
+    early = step < warm_frac * total
+    if schedule == "paper":
+        return 0.0 if early else late
+    if schedule == "coarse_first":
+        return 1.0 if early else late
+    raise ValueError(f"unknown lambda schedule {schedule!r}")
+
+
+class PoseLoss(torch.nn.Module):
+    """Holds per-object model points (m) and padded symmetry transforms as buffers."""
+
+    def __init__(self, objects: ObjectSet, alpha: float = 3.0, n_points: int = 500) -> None:
+        super().__init__()
+        self.alpha = alpha
+        pts = torch.from_numpy(objects.model_points[:, :n_points]).float() / 1000.0  # [N,M,3] m
+        s_max = max(len(s) for s in objects.symmetries)
+        sym = torch.eye(4).repeat(len(objects), s_max, 1, 1)
+        for i, s in enumerate(objects.symmetries):
+            sym[i, : len(s)] = torch.from_numpy(s)
+            sym[i, len(s):] = torch.from_numpy(s[0])  # pad with identity (s[0] is identity)
+        sym[..., :3, 3] /= 1000.0
+        self.register_buffer("points", pts)
+        self.register_buffer("sym", sym)
+
+    def rotation_loss(self, R: torch.Tensor, R_gt: torch.Tensor, obj_idx: torch.Tensor) -> torch.Tensor:
+        """R [B,T,3,3], R_gt [B,3,3] -> [B,T] symmetric-aware mean L1 point distance (m)."""
+        x = self.points[obj_idx]  # [B,M,3]
+        S = self.sym[obj_idx]  # [B,S,4,4]
+        xs = x[:, None] @ S[..., :3, :3].transpose(-1, -2) + S[:, :, None, :3, 3]  # [B,S,M,3]
+        gt = xs @ R_gt[:, None].transpose(-1, -2)  # [B,S,M,3]
+        est = x[:, None] @ R.transpose(-1, -2)  # [B,T,M,3]
+        d = (est[:, :, None] - gt[:, None]).abs().sum(-1).mean(-1)  # [B,T,S]
+        return d.min(-1).values
+
+    def forward(self, out: PoseOutput, R_gt: torch.Tensor, gamma_gt: torch.Tensor, obj_idx: torch.Tensor,
+                lam: float) -> tuple[torch.Tensor, dict]:
+        """Total loss (scalar) and per-iteration parts {"L_R": [T], "L_pos": [T], "L": [T]}."""
+        lr = self.rotation_loss(out.R.float(), R_gt.float(), obj_idx).mean(0)  # [T]
+        lp = (out.gamma.float() - gamma_gt.float()[:, None]).abs().sum(-1).mean(0)  # [T]
+        per = self.alpha * lr + lp
+        if per.shape[0] == 1:
+            total = per[0]
+        else:
+            total = lam * per[0] + (1 - lam) * per[1:].sum()
+        return total, {"L_R": lr.detach(), "L_pos": lp.detach(), "L": per.detach()}
