@@ -253,6 +253,7 @@ def vsd(
     taus: Sequence[float],
     normalized_by_diameter: bool = True,
     diameter: float | None = None,
+    depth_gt: np.ndarray | None = None,
 ) -> list[float]:
     """Visible Surface Discrepancy with the step cost [Hodan18], BOP'19 visibility [Hodan20]:
 
@@ -264,13 +265,16 @@ def vsd(
     are divided by the diameter, so ``taus`` are fractions of it (BOP'19: 0.05..0.5). An empty union
     gives e = 1. Returns one error per tau.
 
-    ``render_fn`` is injected (see :data:`RenderFn`); ``depth_test`` is in mm.
+    ``render_fn`` is injected (see :data:`RenderFn`); ``depth_test`` is in mm. ``depth_gt``: the GT
+    pose's rendered depth when the caller already has it (it is then not rendered again).
     """
     if normalized_by_diameter and not diameter:
         raise ValueError("vsd: normalized_by_diameter needs the object diameter")
     dist_test = depth_to_distance(np.asarray(depth_test), K)
     dist_est = depth_to_distance(np.asarray(render_fn(*_pose(R_est, t_est))), K)
-    dist_gt = depth_to_distance(np.asarray(render_fn(*_pose(R_gt, t_gt))), K)
+    if depth_gt is None:
+        depth_gt = render_fn(*_pose(R_gt, t_gt))
+    dist_gt = depth_to_distance(np.asarray(depth_gt), K)
     visib_gt = visibility_mask(dist_test, dist_gt, delta)
     visib_est = visibility_mask(dist_test, dist_est, delta) | (visib_gt & (dist_est > 0))
     inter = visib_gt & visib_est

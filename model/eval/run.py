@@ -1,0 +1,742 @@
+"""``crt6d eval``: evaluate a checkpoint on a BOP split, for every refinement iteration.
+
+    crt6d eval --checkpoint ckpt.safetensors --data /work/shared/lmo --split real-dev \\
+        [--boxes gt|DETECTIONS.json] [--box-jitter 0.1] [--iterations N] [--batch 16] [--device cpu] \\
+        [--out crt6d_lmo-realdev.csv] [--csv-per-iteration] [--models DIR] [--json] [--summary FILE]
+
+What is measured (DESIGN.md §4; definitions in :mod:`metrics` and :mod:`bop_ar`), for iteration 0
+(the coarse pose) up to N (the last refiner), per object and overall:
+
+- ADD(-S) accuracy at 0.02 / 0.05 / 0.1 x diameter (ADD-S for symmetric objects), the AUC of ADD(-S)
+  up to 10 cm (PoseCNN), 2 deg 2 cm and 5 deg 5 cm. Each valid GT target counts once; a target without
+  an estimate is a miss (error inf). "overall" pools all instances; "mean_over_objects" averages the
+  per-object numbers (the LM-O tables' convention).
+- BOP'19 AR_MSSD, AR_MSPD, and AR_VSD when the split has depth and a depth renderer is available
+  (else reported as unavailable with the reason), and their mean AR when all three exist.
+
+All numbers are percentages. Boxes: ``--boxes gt`` crops every valid target GT instance from its
+``bbox_visib`` (optionally jittered, seeded; score 1), ``--boxes FILE`` uses a BOP-style detection file
+``[{scene_id, image_id, category_id, bbox [x,y,w,h], score}]`` (per target, the ``inst_count``
+best-scored detections). The JSON summary records which. Crop box = ``square_box(bbox, 1.2)``.
+
+Targets: ``test_targets_bop19.json`` of the split (or its dataset root) when present, else built from
+the GT like BOP does (instances with visib_fract >= 0.1). Object data (ids, diameters, model points,
+symmetries) come from the checkpoint; continuous symmetries are re-discretised at BOP's step from the
+raw annotations it stores. ``--models DIR`` uses a BOP models folder (vertices, models_info) instead.
+
+The results CSV holds the final iteration (``--csv-per-iteration`` adds one file per iteration);
+``time`` is this process's pose-estimation time per image (crop + network share, no detector, no IO).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections import defaultdict
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import bop_ar, metrics, results
+from .bop_ar import Estimate, GtPose, Target
+
+ADD_FACTORS = (0.02, 0.05, 0.1)
+DEG_CM = ((2, 2), (5, 5))
+AUC_MAX_MM = 100.0
+
+
+# ----------------------------------------------------------------------------------------- inputs
+@dataclass(frozen=True)
+class CropRequest:
+    """One crop to estimate: ``bbox`` (x, y, w, h) in full-image pixels; ``gt_id`` when the box came
+    from that GT instance (then the estimate is paired with it for the ADD-type metrics)."""
+
+    scene_id: int
+    im_id: int
+    obj_id: int
+    bbox: tuple[float, float, float, float]
+    score: float = 1.0
+    gt_id: int | None = None
+
+
+@dataclass
+class ObjectData:
+    """Per-object evaluation data (mm): model points [M,3], diameter, BOP-discretised symmetries."""
+
+    obj_id: int
+    name: str
+    diameter: float
+    points: np.ndarray
+    symmetries: np.ndarray  # [S,4,4]
+
+    @property
+    def symmetric(self) -> bool:
+        return len(self.symmetries) > 1
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    checkpoint: Path
+    data: Path
+    split: str | None
+    boxes: str = "gt"
+    box_jitter: float = 0.0
+    seed: int = 0
+    iterations: int | None = None
+    batch: int = 16
+    device: str = "cpu"
+    out: Path | None = None
+    csv_per_iteration: bool = False
+    models: Path | None = None
+    method: str = "crt6d"
+    max_images: int | None = None
+    progress: bool = True
+    vsd: str = "auto"  # auto | off
+
+
+def jitter_bbox(bbox, f: float, rng: np.random.Generator) -> tuple[float, float, float, float]:
+    """Dynamic-Zoom-In style jitter: centre moved by U(-f, f) x (w, h), size scaled by U(1-f, 1+f)."""
+    x, y, w, h = (float(v) for v in bbox)
+    if f <= 0:
+        return (x, y, w, h)
+    cx = x + w / 2 + rng.uniform(-f, f) * w
+    cy = y + h / 2 + rng.uniform(-f, f) * h
+    s = rng.uniform(1 - f, 1 + f)
+    w2, h2 = max(w * s, 1.0), max(h * s, 1.0)
+    return (cx - w2 / 2, cy - h2 / 2, w2, h2)
+
+
+def load_detections(path: Path) -> list[dict]:
+    """BOP-style detections ``[{scene_id, image_id, category_id, bbox [x,y,w,h], score}]``."""
+    rows = json.loads(Path(path).read_text())
+    if isinstance(rows, dict):  # {"scene/im": [...]} variants are not supported: say so clearly
+        raise ValueError(f"{path}: expected a JSON list of detections [{{scene_id, image_id, category_id, bbox, score}}]")
+    out = []
+    for i, r in enumerate(rows):
+        try:
+            out.append({"scene_id": int(r["scene_id"]), "im_id": int(r.get("image_id", r.get("im_id"))),
+                        "obj_id": int(r.get("category_id", r.get("obj_id"))),
+                        "bbox": tuple(float(v) for v in r["bbox"]), "score": float(r.get("score", 1.0))})
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"{path}: detection {i} lacks scene_id/image_id/category_id/bbox ({e})") from None
+    return out
+
+
+def gt_requests(gts: Sequence[GtPose], valid: dict, bboxes: dict, jitter: float, seed: int) -> list[CropRequest]:
+    """One crop per valid target GT instance, from its bbox_visib (jittered when ``jitter`` > 0)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for g in gts:
+        key = (g.scene_id, g.im_id, g.gt_id)
+        if not valid.get(key):
+            continue
+        bb = bboxes.get(key)
+        if bb is None or bb[2] <= 0 or bb[3] <= 0:
+            continue  # no visible box: the target stays a miss
+        out.append(CropRequest(g.scene_id, g.im_id, g.obj_id, jitter_bbox(bb, jitter, rng), 1.0, g.gt_id))
+    return out
+
+
+def detection_requests(dets: Sequence[dict], targets: Sequence[Target]) -> list[CropRequest]:
+    """Per target, its ``inst_count`` best-scored detections (the only ones BOP scoring would use)."""
+    by_key = defaultdict(list)
+    for d in dets:
+        by_key[(d["scene_id"], d["im_id"], d["obj_id"])].append(d)
+    out = []
+    for t in targets:
+        ds = sorted(by_key.get((t.scene_id, t.im_id, t.obj_id), []), key=lambda d: -d["score"])
+        for d in ds[: t.inst_count]:
+            if d["bbox"][2] > 0 and d["bbox"][3] > 0:
+                out.append(CropRequest(t.scene_id, t.im_id, t.obj_id, d["bbox"], d["score"], None))
+    return out
+
+
+# ----------------------------------------------------------------------------------------- objects
+def objects_from_checkpoint(objects) -> dict[int, ObjectData]:
+    """ObjectData from a crt6d ObjectSet; continuous symmetries re-discretised at BOP's 0.01 step
+    from the raw ``symmetry_info`` when present (the training set uses a coarser step)."""
+    out = {}
+    info_list = list(getattr(objects, "symmetry_info", []) or [])
+    for i, oid in enumerate(objects.obj_ids):
+        info = info_list[i] if i < len(info_list) else {}
+        if info:
+            syms = metrics.symmetry_transformations(info, 0.01)
+        else:
+            syms = np.asarray(objects.symmetries[i], np.float64).reshape(-1, 4, 4)
+        out[int(oid)] = ObjectData(int(oid), objects.names[i], float(objects.diameters[i]),
+                                   np.asarray(objects.model_points[i], np.float64), syms)
+    return out
+
+
+def objects_from_bop_models(models_dir: Path, obj_ids: Sequence[int]) -> dict[int, ObjectData]:
+    """ObjectData from a BOP models folder (mesh vertices as the point set, as the BOP toolkit does)."""
+    from crt6d.model.data.bop import read_models_info
+    from crt6d.model.data.mesh import read_ply
+
+    infos = read_models_info(models_dir)
+    out = {}
+    for oid in obj_ids:
+        if oid not in infos:
+            raise KeyError(f"object {oid} not in {models_dir}/models_info.json")
+        mesh = read_ply(Path(models_dir) / f"obj_{oid:06d}.ply")
+        out[oid] = ObjectData(oid, f"obj_{oid:06d}", infos[oid].diameter, np.asarray(mesh.vertices, np.float64),
+                              metrics.symmetry_transformations(infos[oid].raw, 0.01))
+    return out
+
+
+# ----------------------------------------------------------------------------------------- model
+@dataclass
+class Predictions:
+    """R [N,T,3,3], t [N,T,3] for the N requests (T = iterations + 1); seconds per image."""
+
+    R: np.ndarray
+    t: np.ndarray
+    image_time: dict[tuple[int, int], float] = field(default_factory=dict)
+    image_size: dict[tuple[int, int], tuple[int, int]] = field(default_factory=dict)  # (width, height)
+
+
+def run_model(loaded, images: dict, requests: Sequence[CropRequest], n_iter: int | None, batch: int,
+              device: str, progress: bool) -> Predictions:
+    """Crop, batch and run the network over ``requests`` (sorted by image so each image is decoded
+    once). ``images[(scene, im)]`` is a BopImage. Per-image time = its crops' crop time + their share
+    (by count) of each batch's forward time."""
+    import torch
+
+    from crt6d.model.crop import crop_image, square_box_np
+
+    model = loaded.model
+    s = int(getattr(model, "input_size", None) or loaded.config.input_size)
+    objects = loaded.objects
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover
+        tqdm = None
+    order = sorted(range(len(requests)), key=lambda i: (requests[i].scene_id, requests[i].im_id))
+    R_out: list[np.ndarray | None] = [None] * len(requests)
+    t_out: list[np.ndarray | None] = [None] * len(requests)
+    image_time: dict[tuple[int, int], float] = defaultdict(float)
+    image_size: dict[tuple[int, int], tuple[int, int]] = {}
+    bar = tqdm(total=len(requests), desc="eval crops", unit="crop", disable=not progress, file=sys.stderr) if tqdm else None
+    cache_key, cache_img = None, None
+    with torch.inference_mode():
+        for b0 in range(0, len(order), batch):
+            idx = order[b0 : b0 + batch]
+            crops, boxes, Ks, obj_idx = [], [], [], []
+            for i in idx:
+                r = requests[i]
+                t0 = time.perf_counter()
+                key = (r.scene_id, r.im_id)
+                if key != cache_key:
+                    cache_key, cache_img = key, images[key].load_rgb()
+                    image_size[key] = (int(cache_img.shape[1]), int(cache_img.shape[0]))
+                box = square_box_np(r.bbox, 1.2)
+                crops.append(crop_image(cache_img, box, s))
+                boxes.append(box)
+                Ks.append(images[key].K)
+                obj_idx.append(objects.index_of(r.obj_id))
+                image_time[key] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            x = torch.from_numpy(np.stack(crops)).to(device).permute(0, 3, 1, 2).float().div_(255.0)
+            out = model(x, torch.as_tensor(obj_idx, dtype=torch.long, device=device),
+                        torch.as_tensor(np.stack(boxes), dtype=torch.float32, device=device),
+                        torch.as_tensor(np.stack(Ks), dtype=torch.float32, device=device),
+                        None, None, n_iter=n_iter)
+            Rb = out.R.detach().double().cpu().numpy()
+            tb = out.t.detach().double().cpu().numpy()
+            dt = (time.perf_counter() - t0) / len(idx)
+            for j, i in enumerate(idx):
+                R_out[i], t_out[i] = Rb[j], tb[j]
+                image_time[(requests[i].scene_id, requests[i].im_id)] += dt
+            if bar is not None:
+                bar.update(len(idx))
+    if bar is not None:
+        bar.close()
+    if not requests:
+        T = (n_iter if n_iter is not None else 0) + 1
+        return Predictions(np.zeros((0, T, 3, 3)), np.zeros((0, T, 3)), {})
+    return Predictions(np.stack(R_out), np.stack(t_out), dict(image_time), image_size)
+
+
+# ----------------------------------------------------------------------------------------- scoring
+def pair_estimates(groups_est: dict, groups_gt: dict, objs: dict[int, ObjectData]) -> list[tuple[GtPose, Estimate | None, float]]:
+    """Pair each valid GT with at most one estimate for the ADD-type metrics. Estimates that carry a
+    ``gt_id`` (GT boxes) are paired with it; otherwise, per (image, object), estimates in decreasing
+    score each take the unpaired valid GT with the smallest ADD(-S). Returns (gt, est|None, add_s)."""
+    out = []
+    for key, gts in groups_gt.items():
+        ests = groups_est.get(key, [])
+        ob = objs[key[2]]
+        by_gt = {e_gt: e for e, e_gt in ests if e_gt is not None}
+        free = [e for e, e_gt in ests if e_gt is None]
+        taken = set()
+        pairs: dict[int, tuple[Estimate, float]] = {}
+        for g in gts:
+            if g.gt_id in by_gt:
+                e = by_gt[g.gt_id]
+                pairs[g.gt_id] = (e, metrics.add_s_auto(e.R, e.t, g.R, g.t, ob.points, ob.symmetric))
+        for e in sorted(free, key=lambda e: -e.score):
+            cands = [(metrics.add_s_auto(e.R, e.t, g.R, g.t, ob.points, ob.symmetric), g.gt_id)
+                     for g in gts if g.gt_id not in pairs and g.gt_id not in taken]
+            if cands:
+                err, gid = min(cands)
+                taken.add(gid)
+                pairs[gid] = (e, err)
+        for g in gts:
+            e, err = pairs.get(g.gt_id, (None, math.inf))
+            out.append((g, e, err))
+    return out
+
+
+def _pct(x: float) -> float:
+    return round(100.0 * float(x), 4)
+
+
+def add_type_metrics(pairs, objs: dict[int, ObjectData]) -> dict:
+    """ADD(-S)@k, AUC ADD(-S) 10 cm, n deg n cm — overall (pooled), mean over objects, per object."""
+    per_obj: dict[int, dict[str, list]] = defaultdict(lambda: defaultdict(list))
+    for g, e, err in pairs:
+        d = per_obj[g.obj_id]
+        d["err"].append(err)
+        d["diam"].append(objs[g.obj_id].diameter)
+        if e is None:
+            d["re"].append(math.inf)
+            d["te"].append(math.inf)
+        else:
+            d["re"].append(metrics.re(e.R, g.R))
+            d["te"].append(metrics.te(e.t, g.t))
+
+    def block(err, diam, re_, te_) -> dict:
+        err, diam, re_, te_ = (np.asarray(v, np.float64) for v in (err, diam, re_, te_))
+        n = max(len(err), 1)
+        b = {f"add_s_{k:g}d": _pct((err < k * diam).sum() / n) for k in ADD_FACTORS}
+        b["auc_add_s_10cm"] = _pct(metrics.auc_posecnn(err, AUC_MAX_MM))
+        for deg, cm in DEG_CM:
+            b[f"{deg}deg{cm}cm"] = _pct(((re_ < deg) & (te_ < 10.0 * cm)).sum() / n)
+        b["n"] = int(len(err))
+        return b
+
+    per = {o: block(d["err"], d["diam"], d["re"], d["te"]) for o, d in sorted(per_obj.items())}
+    all_ = {k: [v for d in per_obj.values() for v in d[k]] for k in ("err", "diam", "re", "te")}
+    overall = block(all_["err"], all_["diam"], all_["re"], all_["te"]) if pairs else {}
+    mean = {k: round(float(np.mean([p[k] for p in per.values()])), 4) for k in overall if k != "n"} if per else {}
+    return {"overall": overall, "mean_over_objects": mean, "per_object": per}
+
+
+def _spheres_overlap_2d(t_e, t_g, radius: float, K) -> bool:
+    """Whether the projections of the object's bounding spheres in the two poses may overlap (the BOP
+    toolkit's shortcut: if the silhouettes cannot overlap, V_e n V_g is empty and VSD = 1 without
+    rendering). The disc radius f r / z underestimates an off-axis sphere's image, so the test keeps a
+    1.5x margin (it only decides whether to render, never the error); a sphere reaching z <= r counts
+    as overlapping."""
+    t_e, t_g = np.asarray(t_e, float).reshape(3), np.asarray(t_g, float).reshape(3)
+    if t_e[2] <= radius or t_g[2] <= radius:
+        return True
+    f = float(np.asarray(K)[0, 0])
+    pe, pg = t_e[:2] / t_e[2] * f, t_g[:2] / t_g[2] * f
+    re_, rg_ = f * radius / t_e[2], f * radius / t_g[2]
+    return bool(np.linalg.norm(pe - pg) < (re_ + rg_) * 1.5)
+
+
+class DepthRenderer:
+    """Depth of one object in one pose, for VSD, with the project's moderngl renderer
+    (:class:`crt6d.model.data.render.Renderer`; one GL context, one canvas per image size)."""
+
+    def __init__(self, meshes: dict) -> None:
+        from crt6d.model.data.render import Renderer  # noqa: F401 - fail early if unavailable
+
+        self.meshes = meshes
+        self._renderers: dict[tuple[int, int], object] = {}
+
+    def __call__(self, obj_id: int, K: np.ndarray, width: int, height: int) -> Callable:
+        from crt6d.model.data.render import DrawItem, Lighting, Renderer
+
+        r = self._renderers.get((width, height))
+        if r is None:
+            r = self._renderers[(width, height)] = Renderer(width, height)
+        key = f"obj{obj_id}"
+        if key not in r._meshes:  # noqa: SLF001 - Renderer has no "has_mesh"
+            r.add_mesh(key, self.meshes[obj_id])
+        light = Lighting()
+
+        def render(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+            P = np.eye(4)
+            P[:3, :3], P[:3, 3] = R, t
+            return r.render([DrawItem(key, P)], K, light).depth
+
+        return render
+
+    def release(self) -> None:
+        for r in self._renderers.values():
+            r.release()
+        self._renderers.clear()
+
+
+def vsd_meshes(cfg: "EvalConfig", ds, objs: dict[int, "ObjectData"]) -> tuple[dict | None, str]:
+    """Meshes for the VSD renderer: ``--models``, else the dataset's own models folder, else the
+    built-in procedural set — each only if it has every object with a diameter within 2% of the
+    checkpoint's (so the rendered model is the evaluated one). Returns (meshes | None, source/reason)."""
+    from crt6d.model.data.mesh import read_ply
+
+    cands = []
+    if cfg.models is not None:
+        cands.append(("models", Path(cfg.models)))
+    d = ds.models_dir()
+    if d is not None:
+        cands.append(("dataset models", d))
+    cands.append(("procedural", None))
+    why = []
+    for label, folder in cands:
+        try:
+            if folder is None:
+                from crt6d.model.data.procedural import procedural_objects
+
+                meshes, infos = procedural_objects()
+            else:
+                from crt6d.model.data.bop import read_models_info
+
+                infos = {o: i.raw for o, i in read_models_info(folder).items()}
+                meshes = {o: read_ply(Path(folder) / f"obj_{o:06d}.ply") for o in objs if o in infos}
+        except Exception as e:  # noqa: BLE001 - try the next source
+            why.append(f"{label}: {type(e).__name__}: {e}")
+            continue
+        ok = all(o in meshes and abs(float(infos[o]["diameter"]) - ob.diameter) <= 0.02 * ob.diameter
+                 for o, ob in objs.items())
+        if ok:
+            return {o: meshes[o] for o in objs}, f"{label}" + (f" {folder}" if folder else "")
+        why.append(f"{label}: objects/diameters do not match the checkpoint")
+    return None, "no meshes for the depth renderer (" + "; ".join(why) + ")"
+
+
+class _IndexedEstimate(Estimate):
+    """An Estimate that remembers its request index (to look up precomputed errors)."""
+
+    def __init__(self, req: int, **kw) -> None:
+        super().__init__(**kw)
+        object.__setattr__(self, "req", req)
+
+
+def bop_pair_errors(requests: Sequence[CropRequest], preds: "Predictions", gts_by_key: dict,
+                    objs: dict[int, "ObjectData"], images: dict, renderer: "DepthRenderer | None",
+                    taus=bop_ar.VSD_TAUS, delta=bop_ar.VSD_DELTA, progress: bool = False) -> dict:
+    """BOP errors of every request vs every GT of its object in its image, for ALL iterations at once
+    (image by image: the depth image is read and each GT rendered once):
+    ``{(request index, gt_id): {"mssd": [T] mm, "mspd": [T] px x 640/width, "vsd": [T, n_tau]}}``."""
+    T = preds.R.shape[1]
+    by_image = defaultdict(list)
+    for i, r in enumerate(requests):
+        by_image[(r.scene_id, r.im_id)].append(i)
+    out = {}
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover
+        tqdm = None
+    keys = sorted(by_image)
+    it = tqdm(keys, desc="BOP errors", unit="img", disable=not progress, file=sys.stderr) if tqdm else keys
+    for key in it:
+        im = images[key]
+        width, height = preds.image_size.get(key, (640, 480))
+        depth = None
+        gt_depth: dict[int, np.ndarray] = {}
+        if renderer is not None:
+            depth = im.load_depth()
+            height, width = depth.shape
+        for i in by_image[key]:
+            r = requests[i]
+            ob = objs[r.obj_id]
+            render = renderer(r.obj_id, im.K, width, height) if renderer is not None else None
+            for g in gts_by_key.get((r.scene_id, r.im_id, r.obj_id), []):
+                e = {"mssd": [], "mspd": [], **({"vsd": []} if render else {})}
+                for k in range(T):
+                    R, t = preds.R[i, k], preds.t[i, k]
+                    e["mssd"].append(metrics.mssd(R, t, g.R, g.t, ob.points, ob.symmetries))
+                    e["mspd"].append(metrics.mspd(R, t, g.R, g.t, im.K, ob.points, ob.symmetries) * 640.0 / width)
+                    if render is None:
+                        continue
+                    if not _spheres_overlap_2d(t, g.t, ob.diameter / 2, im.K):
+                        e["vsd"].append([1.0] * len(taus))
+                        continue
+                    if g.gt_id not in gt_depth:
+                        gt_depth[g.gt_id] = render(g.R, g.t)
+                    d_gt = gt_depth[g.gt_id]
+                    e["vsd"].append(metrics.vsd(R, t, g.R, g.t, depth, im.K, render, delta, taus, True,
+                                                ob.diameter, depth_gt=d_gt))
+                out[(i, g.gt_id)] = {n: np.asarray(v, np.float64) for n, v in e.items()}
+    return out
+
+
+def bop_metrics(estimates, gts, targets, objs, error_fn) -> dict:
+    """AR_MSSD / AR_MSPD (/ AR_VSD, AR) in percent, overall and per object."""
+    groups = bop_ar.build_groups(estimates, gts, targets, {o: ob.diameter for o, ob in objs.items()}, error_fn)
+    ars = bop_ar.average_recalls(groups)
+    out: dict = {"overall": {}, "per_object": defaultdict(dict)}
+    for name in ("mssd", "mspd", "vsd", "ar"):
+        if name not in ars:
+            continue
+        key = "ar" if name == "ar" else f"ar_{name}"
+        out["overall"][key] = _pct(ars[name]["overall"])
+        for o, v in ars[name]["per_object"].items():
+            out["per_object"][o][key] = _pct(v)
+    out["per_object"] = dict(sorted(out["per_object"].items()))
+    return out
+
+
+# ----------------------------------------------------------------------------------------- main
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="crt6d eval", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", required=True, type=Path, help="crt6d checkpoint (.safetensors)")
+    p.add_argument("--data", required=True, type=Path, help="BOP dataset root (or a split folder)")
+    p.add_argument("--split", default=None, help="split folder under --data (e.g. test, real-dev); omit if --data is the split")
+    p.add_argument("--boxes", default="gt", help="'gt' (bbox_visib of each valid target) or a BOP detections JSON")
+    p.add_argument("--box-jitter", type=float, default=0.0, help="with --boxes gt: jitter centre/size by U(-F,F) (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the box jitter")
+    p.add_argument("--iterations", type=int, default=None, help="refinement iterations (default: all refiners)")
+    p.add_argument("--batch", type=int, default=16, help="crops per forward pass")
+    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:0)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="BOP results CSV of the final iteration; name METHOD_DATASET-SPLIT.csv (warns otherwise)")
+    p.add_argument("--csv-per-iteration", action="store_true", help="also write one results CSV per iteration")
+    p.add_argument("--models", type=Path, default=None, help="use a BOP models folder for the metrics instead of the checkpoint's")
+    p.add_argument("--method", default="crt6d", help="method name used in per-iteration CSV names")
+    p.add_argument("--max-images", type=int, default=None, help="evaluate only the first N target images")
+    p.add_argument("--no-vsd", action="store_true", help="skip AR_VSD even when depth exists")
+    p.add_argument("--json", action="store_true", help="print the JSON summary to stdout (else a table)")
+    p.add_argument("--summary", type=Path, default=None, help="also write the JSON summary to this file")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (CPU)")
+    return p
+
+
+def _iteration_csv_path(out: Path, method: str, it: int) -> Path:
+    try:
+        r = results.parse_result_filename(out)
+        name = results.result_filename(f"{r.method}it{it}", r.dataset, r.split, r.split_type)
+    except ValueError:
+        name = f"{out.stem}.iter{it}{out.suffix or '.csv'}"
+    return out.with_name(name)
+
+
+def evaluate(cfg: EvalConfig, log=print) -> dict:
+    """Run the whole evaluation; returns the JSON summary (see module docstring)."""
+    import torch
+
+    from crt6d.model.checkpoint import load_checkpoint
+    from crt6d.model.data.bop import BopDataset
+
+    ds = BopDataset(cfg.data, cfg.split)
+    loaded = load_checkpoint(str(cfg.checkpoint), device=cfg.device)
+    objects = loaded.objects
+    known = set(int(o) for o in objects.obj_ids)
+
+    # targets: the BOP file when present (restricted to images we have), else from the GT
+    all_gts = [GtPose(im.scene_id, im.im_id, inst.gt_id, inst.obj_id, inst.R, inst.t, inst.visib_fract)
+               for im in ds for inst in im.instances]
+    tpath = ds.test_targets_path()
+    if tpath is not None:
+        targets = [Target(t.scene_id, t.im_id, t.obj_id, t.inst_count) for t in ds.test_targets(tpath)]
+        targets_source = str(tpath)
+    else:
+        targets = bop_ar.targets_from_gt(all_gts, 0.1)
+        targets_source = "ground truth (visib_fract >= 0.1)"
+    have = {im.key for im in ds}
+    skipped_objects = sorted({t.obj_id for t in targets if t.obj_id not in known})
+    targets = [t for t in targets if (t.scene_id, t.im_id) in have and t.obj_id in known]
+    image_keys = sorted({(t.scene_id, t.im_id) for t in targets})
+    if cfg.max_images is not None:
+        image_keys = image_keys[: cfg.max_images]
+        keep = set(image_keys)
+        targets = [t for t in targets if (t.scene_id, t.im_id) in keep]
+    images = {k: ds.image(*k) for k in image_keys}
+    tset = {(t.scene_id, t.im_id, t.obj_id): t for t in targets}
+    gts = [g for g in all_gts if (g.scene_id, g.im_id, g.obj_id) in tset]
+
+    # valid GT per target (BOP'19: inst_count most visible)
+    by_key = defaultdict(list)
+    for g in gts:
+        by_key[(g.scene_id, g.im_id, g.obj_id)].append(g)
+    valid = {}
+    groups_gt = {}
+    for k, gl in by_key.items():
+        gl = sorted(gl, key=lambda g: g.gt_id)
+        mask = bop_ar.valid_gt_mask(gl, tset[k].inst_count)
+        groups_gt[k] = [g for g, m in zip(gl, mask) if m]
+        for g, m in zip(gl, mask):
+            valid[(g.scene_id, g.im_id, g.gt_id)] = bool(m)
+
+    # boxes
+    if cfg.boxes == "gt":
+        bboxes = {(im.scene_id, im.im_id, inst.gt_id): inst.bbox_visib for im in images.values() for inst in im.instances}
+        requests = gt_requests(gts, valid, bboxes, cfg.box_jitter, cfg.seed)
+        boxes_info = {"source": "gt", "field": "bbox_visib", "jitter": cfg.box_jitter, "seed": cfg.seed,
+                      "scale": 1.2}
+    else:
+        dets = load_detections(Path(cfg.boxes))
+        requests = detection_requests(dets, targets)
+        boxes_info = {"source": "detections", "file": str(cfg.boxes), "n_detections_in_file": len(dets),
+                      "selection": "per target, the inst_count best-scored detections", "scale": 1.2}
+
+    # objects for the metrics
+    if cfg.models is not None:
+        objs = objects_from_bop_models(cfg.models, sorted(known))
+        objects_source = f"BOP models {cfg.models}"
+    else:
+        objs = objects_from_checkpoint(objects)
+        objects_source = "checkpoint"
+
+    # network
+    log(f"eval: {len(images)} images, {len(targets)} targets, {len(requests)} crops, device {cfg.device}")
+    preds = run_model(loaded, images, requests, cfg.iterations, cfg.batch, cfg.device, cfg.progress)
+    n_iters = preds.R.shape[1] if len(requests) else (cfg.iterations or 0) + 1
+    image_time = {k: preds.image_time.get(k, 0.0) for k in image_keys}
+
+    # BOP errors of every (request, GT) pair for all iterations; VSD only with depth + a renderer
+    has_depth = bool(images) and all(im.depth_path is not None for im in images.values())
+    renderer, vsd_reason, vsd_source = None, "", None
+    if cfg.vsd == "off":
+        vsd_reason = "disabled (--no-vsd)"
+    elif not has_depth:
+        vsd_reason = "the split has no depth images"
+    else:
+        meshes, msg = vsd_meshes(cfg, ds, objs)
+        if meshes is None:
+            vsd_reason = msg
+        else:
+            try:
+                renderer = DepthRenderer(meshes)
+                vsd_source = msg
+            except Exception as e:  # noqa: BLE001 - no GL here: report, do not fail the evaluation
+                vsd_reason = f"depth renderer unavailable ({type(e).__name__}: {e})"
+    all_gts_by_key = defaultdict(list)
+    for g in gts:
+        all_gts_by_key[(g.scene_id, g.im_id, g.obj_id)].append(g)
+    try:
+        pair_err = bop_pair_errors(requests, preds, all_gts_by_key, objs, images, renderer,
+                                   progress=cfg.progress)
+    except Exception as e:  # noqa: BLE001 - e.g. a GL failure at the first render: retry without VSD
+        if renderer is None:
+            raise
+        vsd_reason = f"depth rendering failed ({type(e).__name__}: {e})"
+        renderer = None
+        pair_err = bop_pair_errors(requests, preds, all_gts_by_key, objs, images, None, progress=cfg.progress)
+    finally:
+        if renderer is not None:
+            renderer.release()
+    with_vsd = renderer is not None
+
+    per_iter = {}
+    csv_paths = {}
+    for it in range(n_iters):
+        ests, ests_gt = [], defaultdict(list)
+        for i, r in enumerate(requests):
+            e = _IndexedEstimate(i, scene_id=r.scene_id, im_id=r.im_id, obj_id=r.obj_id, score=r.score,
+                                 R=preds.R[i, it], t=preds.t[i, it],
+                                 time=round(image_time.get((r.scene_id, r.im_id), 0.0), 6))
+            ests.append(e)
+            ests_gt[(r.scene_id, r.im_id, r.obj_id)].append((e, r.gt_id))
+        pairs = pair_estimates(ests_gt, groups_gt, objs)
+        add_m = add_type_metrics(pairs, objs)
+        bop_m = bop_metrics(ests, gts, targets, objs,
+                            lambda e, g, _it=it: {n: v[_it] for n, v in pair_err[(e.req, g.gt_id)].items()})
+        per_object = {}
+        for o in sorted(set(add_m["per_object"]) | set(bop_m["per_object"])):
+            per_object[str(o)] = {"name": objs[o].name, **add_m["per_object"].get(o, {}), **bop_m["per_object"].get(o, {})}
+        per_iter[str(it)] = {"overall": {**add_m["overall"], **bop_m["overall"]},
+                             "mean_over_objects": add_m["mean_over_objects"], "per_object": per_object}
+        final = it == n_iters - 1
+        if cfg.out is not None and cfg.csv_per_iteration:
+            path = _iteration_csv_path(cfg.out, cfg.method, it)
+            results.write_results(path, ests, validate_name=False)
+            csv_paths[str(it)] = str(path)
+        if cfg.out is not None and final:
+            results.write_results(cfg.out, ests, validate_name=False)
+            csv_paths["final"] = str(cfg.out)
+
+    times = [v for v in image_time.values()]
+    summary = {
+        "checkpoint": str(cfg.checkpoint),
+        "data": str(ds.split_root),
+        "split": cfg.split,
+        "device": cfg.device,
+        "boxes": boxes_info,
+        "targets": {"source": targets_source, "n_targets": len(targets),
+                    "n_valid_gt": sum(len(v) for v in groups_gt.values()),
+                    "skipped_objects_not_in_checkpoint": skipped_objects},
+        "n_images": len(images),
+        "n_estimates": len(requests),
+        "objects_source": objects_source,
+        "iterations": per_iter,
+        "final_iteration": n_iters - 1,
+        "ar_vsd": {"available": with_vsd, "reason": vsd_reason or None, "meshes": vsd_source,
+                   "delta_mm": bop_ar.VSD_DELTA, "taus": list(bop_ar.VSD_TAUS)},
+        "results_csv": csv_paths,
+        "time_per_image_s": {"mean": round(float(np.mean(times)), 6) if times else None,
+                             "note": "crop + network share per image; no detector, no image decoding"},
+        "units": "percent (ADD(-S)@k d, AUC ADD(-S) to 10 cm, n deg n cm, BOP'19 AR); n = valid GT targets",
+        "torch_threads": torch.get_num_threads(),
+    }
+    if cfg.out is not None:
+        try:
+            results.parse_result_filename(cfg.out)
+        except ValueError as e:
+            summary["results_csv_name_warning"] = str(e)
+    return summary
+
+
+def format_table(summary: dict) -> str:
+    cols = ["add_s_0.02d", "add_s_0.05d", "add_s_0.1d", "auc_add_s_10cm", "2deg2cm", "5deg5cm",
+            "ar_mssd", "ar_mspd", "ar_vsd", "ar"]
+    b = summary["boxes"]
+    lines = [f"boxes: {b['source']}" + (f" (jitter {b['jitter']})" if b["source"] == "gt" else f" ({b['file']})"),
+             f"images {summary['n_images']}  valid GT {summary['targets']['n_valid_gt']}  estimates {summary['n_estimates']}",
+             "iter  " + "  ".join(f"{c:>14}" for c in cols)]
+    for it, d in summary["iterations"].items():
+        o = d["overall"]
+        lines.append(f"{it:>4}  " + "  ".join(f"{o[c]:>14.2f}" if c in o else f"{'-':>14}" for c in cols))
+    if not summary["ar_vsd"]["available"]:
+        lines.append(f"AR_VSD unavailable: {summary['ar_vsd']['reason']}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    if args.boxes != "gt" and not Path(args.boxes).is_file():
+        print(f"crt6d eval: --boxes must be 'gt' or an existing detections JSON, got {args.boxes!r}", file=sys.stderr)
+        return 2
+    if args.boxes != "gt" and args.box_jitter:
+        print("crt6d eval: --box-jitter applies to --boxes gt only", file=sys.stderr)
+        return 2
+    cfg = EvalConfig(checkpoint=args.checkpoint, data=args.data, split=args.split, boxes=args.boxes,
+                     box_jitter=args.box_jitter, seed=args.seed, iterations=args.iterations, batch=args.batch,
+                     device=args.device, out=args.out, csv_per_iteration=args.csv_per_iteration,
+                     models=args.models, method=args.method, max_images=args.max_images,
+                     progress=not args.no_progress, vsd="off" if args.no_vsd else "auto")
+    if cfg.out is not None:
+        try:
+            results.parse_result_filename(cfg.out)
+        except ValueError as e:
+            print(f"crt6d eval: warning: {e}", file=sys.stderr)
+    log = (lambda *a: print(*a, file=sys.stderr))
+    try:
+        summary = evaluate(cfg, log=log)
+    except (FileNotFoundError, KeyError, ValueError) as e:
+        print(f"crt6d eval: error: {e}", file=sys.stderr)
+        return 1
+    text = json.dumps(summary, indent=2)
+    if args.summary is not None:
+        args.summary.parent.mkdir(parents=True, exist_ok=True)
+        args.summary.write_text(text + "\n")
+    print(text if args.json else format_table(summary))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
