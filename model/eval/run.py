@@ -204,7 +204,8 @@ def run_model(loaded, images: dict, requests: Sequence[CropRequest], n_iter: int
               device: str, progress: bool) -> Predictions:
     """Crop, batch and run the network over ``requests`` (sorted by image so each image is decoded
     once). ``images[(scene, im)]`` is a BopImage. Per-image time = its crops' crop time + their share
-    (by count) of each batch's forward time."""
+    (by count) of each batch's forward time (after one untimed warm-up forward). On CUDA the
+    ``.cpu()`` copy of the outputs synchronises, so the forward time is the real compute time."""
     import torch
 
     from crt6d.model.crop import crop_image, square_box_np
@@ -224,6 +225,11 @@ def run_model(loaded, images: dict, requests: Sequence[CropRequest], n_iter: int
     bar = tqdm(total=len(requests), desc="eval crops", unit="crop", disable=not progress, file=sys.stderr) if tqdm else None
     cache_key, cache_img = None, None
     with torch.inference_mode():
+        if requests:  # one untimed warm-up forward so the first image's time excludes lazy init
+            k0 = (requests[order[0]].scene_id, requests[order[0]].im_id)
+            model(torch.zeros(1, 3, s, s, device=device), torch.zeros(1, dtype=torch.long, device=device),
+                  torch.tensor([[s / 2, s / 2, float(s)]], device=device),
+                  torch.as_tensor(images[k0].K, dtype=torch.float32, device=device)[None], None, None, n_iter=n_iter)
         for b0 in range(0, len(order), batch):
             idx = order[b0 : b0 + batch]
             crops, boxes, Ks, obj_idx = [], [], [], []
@@ -555,7 +561,7 @@ def evaluate(cfg: EvalConfig, log=print) -> dict:
     tset = {(t.scene_id, t.im_id, t.obj_id): t for t in targets}
     gts = [g for g in all_gts if (g.scene_id, g.im_id, g.obj_id) in tset]
 
-    # valid GT per target (BOP'19: inst_count most visible)
+    # valid GT per target (BOP'19: inst_count most visible); by_key holds all GT of target objects
     by_key = defaultdict(list)
     for g in gts:
         by_key[(g.scene_id, g.im_id, g.obj_id)].append(g)
@@ -611,18 +617,15 @@ def evaluate(cfg: EvalConfig, log=print) -> dict:
                 vsd_source = msg
             except Exception as e:  # noqa: BLE001 - no GL here: report, do not fail the evaluation
                 vsd_reason = f"depth renderer unavailable ({type(e).__name__}: {e})"
-    all_gts_by_key = defaultdict(list)
-    for g in gts:
-        all_gts_by_key[(g.scene_id, g.im_id, g.obj_id)].append(g)
     try:
-        pair_err = bop_pair_errors(requests, preds, all_gts_by_key, objs, images, renderer,
+        pair_err = bop_pair_errors(requests, preds, by_key, objs, images, renderer,
                                    progress=cfg.progress)
     except Exception as e:  # noqa: BLE001 - e.g. a GL failure at the first render: retry without VSD
         if renderer is None:
             raise
         vsd_reason = f"depth rendering failed ({type(e).__name__}: {e})"
         renderer = None
-        pair_err = bop_pair_errors(requests, preds, all_gts_by_key, objs, images, None, progress=cfg.progress)
+        pair_err = bop_pair_errors(requests, preds, by_key, objs, images, None, progress=cfg.progress)
     finally:
         if renderer is not None:
             renderer.release()
