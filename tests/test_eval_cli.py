@@ -183,3 +183,20 @@ def test_eval_cli_lmo_real_dev_smoke(tmp_path, capsys):
     assert s["targets"]["source"].endswith("test_targets_bop19.json")
     assert s["n_images"] == 2 and s["n_estimates"] == 16
     assert s["ar_vsd"]["available"] is False and "depth" in s["ar_vsd"]["reason"]
+
+
+def test_iteration_csv_names():
+    assert run._iteration_csv_path(Path("/o/crt6d_lmo-test.csv"), 2) == Path("/o/crt6dit2_lmo-test.csv")
+    results.parse_result_filename(run._iteration_csv_path(Path("crt6d_lmo-test.csv"), 0))
+    assert run._iteration_csv_path(Path("/o/results.csv"), 1) == Path("/o/results.iter1.csv")
+
+
+def test_gt_box_jitter_is_seeded_and_bounded():
+    rng = np.random.default_rng(3)
+    for _ in range(100):
+        x, y, w, h = run.jitter_bbox((100, 50, 40, 20), 0.1, rng)
+        assert abs(x + w / 2 - 120) <= 4.0 + 1e-9 and abs(y + h / 2 - 60) <= 2.0 + 1e-9
+        assert 0.9 * 40 - 1e-9 <= w <= 1.1 * 40 + 1e-9 and w / h == pytest.approx(2.0)
+    a = run.jitter_bbox((0, 0, 10, 10), 0.2, np.random.default_rng(1))
+    assert a == run.jitter_bbox((0, 0, 10, 10), 0.2, np.random.default_rng(1))
+    assert run.jitter_bbox((1, 2, 3, 4), 0.0, rng) == (1.0, 2.0, 3.0, 4.0)

@@ -2,7 +2,8 @@
 
     crt6d eval --checkpoint ckpt.safetensors --data /work/shared/lmo --split real-dev \\
         [--boxes gt|DETECTIONS.json] [--box-jitter 0.1] [--iterations N] [--batch 16] [--device cpu] \\
-        [--out crt6d_lmo-realdev.csv] [--csv-per-iteration] [--models DIR] [--json] [--summary FILE]
+        [--out crt6d_lmo-realdev.csv] [--csv-per-iteration] [--models DIR] [--max-images N] [--no-vsd] \\
+        [--json] [--summary FILE] [--no-progress] [--threads T]
 
 What is measured (DESIGN.md §4; definitions in :mod:`metrics` and :mod:`bop_ar`), for iteration 0
 (the coarse pose) up to N (the last refiner), per object and overall:
@@ -93,7 +94,6 @@ class EvalConfig:
     out: Path | None = None
     csv_per_iteration: bool = False
     models: Path | None = None
-    method: str = "crt6d"
     max_images: int | None = None
     progress: bool = True
     vsd: str = "auto"  # auto | off
@@ -508,7 +508,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="BOP results CSV of the final iteration; name METHOD_DATASET-SPLIT.csv (warns otherwise)")
     p.add_argument("--csv-per-iteration", action="store_true", help="also write one results CSV per iteration")
     p.add_argument("--models", type=Path, default=None, help="use a BOP models folder for the metrics instead of the checkpoint's")
-    p.add_argument("--method", default="crt6d", help="method name used in per-iteration CSV names")
     p.add_argument("--max-images", type=int, default=None, help="evaluate only the first N target images")
     p.add_argument("--no-vsd", action="store_true", help="skip AR_VSD even when depth exists")
     p.add_argument("--json", action="store_true", help="print the JSON summary to stdout (else a table)")
@@ -518,7 +517,8 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _iteration_csv_path(out: Path, method: str, it: int) -> Path:
+def _iteration_csv_path(out: Path, it: int) -> Path:
+    """``M_D-S.csv`` -> ``Mit{it}_D-S.csv`` (still a valid BOP name); any other name -> ``stem.iter{it}.csv``."""
     try:
         r = results.parse_result_filename(out)
         name = results.result_filename(f"{r.method}it{it}", r.dataset, r.split, r.split_type)
@@ -652,7 +652,7 @@ def evaluate(cfg: EvalConfig, log=print) -> dict:
                              "mean_over_objects": add_m["mean_over_objects"], "per_object": per_object}
         final = it == n_iters - 1
         if cfg.out is not None and cfg.csv_per_iteration:
-            path = _iteration_csv_path(cfg.out, cfg.method, it)
+            path = _iteration_csv_path(cfg.out, it)
             results.write_results(path, ests, validate_name=False)
             csv_paths[str(it)] = str(path)
         if cfg.out is not None and final:
@@ -720,7 +720,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = EvalConfig(checkpoint=args.checkpoint, data=args.data, split=args.split, boxes=args.boxes,
                      box_jitter=args.box_jitter, seed=args.seed, iterations=args.iterations, batch=args.batch,
                      device=args.device, out=args.out, csv_per_iteration=args.csv_per_iteration,
-                     models=args.models, method=args.method, max_images=args.max_images,
+                     models=args.models, max_images=args.max_images,
                      progress=not args.no_progress, vsd="off" if args.no_vsd else "auto")
     if cfg.out is not None:
         try:
