@@ -357,6 +357,7 @@ class DepthRenderer:
 
         self.meshes = meshes
         self._renderers: dict[tuple[int, int], object] = {}
+        self._uploaded: set[tuple[int, int, str]] = set()
 
     def __call__(self, obj_id: int, K: np.ndarray, width: int, height: int) -> Callable:
         from crt6d.model.data.render import DrawItem, Lighting, Renderer
@@ -365,8 +366,9 @@ class DepthRenderer:
         if r is None:
             r = self._renderers[(width, height)] = Renderer(width, height)
         key = f"obj{obj_id}"
-        if key not in r._meshes:  # noqa: SLF001 - Renderer has no "has_mesh"
+        if (width, height, key) not in self._uploaded:
             r.add_mesh(key, self.meshes[obj_id])
+            self._uploaded.add((width, height, key))
         light = Lighting()
 
         def render(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -380,6 +382,7 @@ class DepthRenderer:
         for r in self._renderers.values():
             r.release()
         self._renderers.clear()
+        self._uploaded.clear()
 
 
 def vsd_meshes(cfg: "EvalConfig", ds, objs: dict[int, "ObjectData"]) -> tuple[dict | None, str]:
