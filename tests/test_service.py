@@ -539,3 +539,15 @@ def test_sigterm_drains_real_server(checkpoint):
     assert refused.status_code == 503 and refused.json()["error"]["reason"] == "draining"
     assert result["r"].status_code == 200 and len(result["r"].json()["poses"]) == 1  # in-flight work finished
     assert rc == 0 and elapsed < 10
+
+
+def test_bundled_sample_request_is_served(http):
+    samples = Path(__file__).resolve().parents[1] / "client" / "samples"
+    if not (samples / "sample_request.json").exists():
+        pytest.skip("no bundled sample")
+    png = (samples / "sample.png").read_bytes()
+    assert len(png) < 300_000
+    req = json.loads((samples / "sample_request.json").read_text())
+    r = http.post("/v1/estimate", json={**req, "image": base64.b64encode(png).decode()})
+    assert r.status_code == 200, r.text
+    assert [p["obj_id"] for p in r.json()["poses"]] == [d["obj_id"] for d in req["detections"]]
