@@ -71,7 +71,7 @@ def hull_points(vertices: np.ndarray, max_points: int = 256) -> np.ndarray:
 
 
 def drop_objects(vertex_sets: Sequence[np.ndarray], rng: np.random.Generator, spread: float = 150.0,
-                 gap: float = 10.0, max_seconds: float = 4.0, densities: Sequence[float] | None = None,
+                 gap: float = 10.0, max_seconds: float = 3.0, densities: Sequence[float] | None = None,
                  friction_range: tuple[float, float] = (0.4, 0.9)) -> list[np.ndarray]:
     """Drop bodies (model-frame vertex arrays, mm) onto the plane z = 0; -> model->world 4x4 poses (mm).
 
@@ -123,7 +123,7 @@ def drop_objects(vertex_sets: Sequence[np.ndarray], rng: np.random.Generator, sp
             quat = _matrix_to_quat(random_rotation(rng))
             body = pb.createMultiBody(mass, shape, basePosition=pos, baseOrientation=quat, physicsClientId=cid)
             pb.changeDynamics(body, -1, lateralFriction=float(rng.uniform(*friction_range)),
-                              rollingFriction=0.001, spinningFriction=0.001, restitution=0.05,
+                              rollingFriction=0.002, spinningFriction=0.002, restitution=0.05,
                               linearDamping=0.3, angularDamping=0.4, physicsClientId=cid)
             bodies.append(body)
             centres.append(c)
@@ -133,7 +133,7 @@ def drop_objects(vertex_sets: Sequence[np.ndarray], rng: np.random.Generator, sp
                 moving = False
                 for b in bodies:
                     lin, angv = pb.getBaseVelocity(b, physicsClientId=cid)
-                    if np.linalg.norm(lin) > 5e-3 or np.linalg.norm(angv) > 5e-2:
+                    if np.linalg.norm(lin) > 0.01 or np.linalg.norm(angv) > 0.15:
                         moving = True
                         break
                 if not moving:
