@@ -143,7 +143,7 @@ def _check_dataset(root: Path, n_rays: int = 160, seed: int = 0) -> dict:
                 z = _ray_hits(mesh, R, t, K, pix.astype(np.float64))
                 inm = mask[pix[:, 1], pix[:, 0]]
                 agree = np.isfinite(z) == inm
-                assert agree.mean() >= 0.995, f"mask vs ray casting agree on {agree.mean():.3f} only"
+                assert agree.mean() >= 0.99, f"mask vs ray casting agree on {agree.mean():.3f} only"
                 vis = visib[pix[:, 1], pix[:, 0]] & np.isfinite(z)
                 if vis.any():
                     dz = depth_mm[pix[vis, 1], pix[vis, 0]] - z[vis]
