@@ -1,0 +1,88 @@
+# syntax=docker/dockerfile:1
+#
+# CRT-6D Serve: REST on :8080, gRPC on :50051, Prometheus metrics on :8080/metrics.
+#
+# GPU host (default; needs the NVIDIA container toolkit, run with --gpus all). PyPI torch wheels bring their
+# own CUDA libraries, so the base image only provides the runtime userland; the host driver must support
+# the CUDA version of the torch wheel (see torch.version.cuda):
+#   docker build -t crt6d:gpu .
+#   docker run --gpus all -p 8080:8080 -p 50051:50051 crt6d:gpu
+#
+# CPU variant (python:3.11-slim and PyTorch's CPU-only wheels, ~10x smaller than the CUDA wheels):
+#   docker build -t crt6d:cpu \
+#     --build-arg BASE_IMAGE=python:3.11-slim \
+#     --build-arg TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu .
+#
+# Extra flags go after the image name: docker run ... crt6d:gpu crt6d serve --max-batch-size 32
+# A trained checkpoint other than the bundled one: mount it and pass --checkpoint /models/x.safetensors.
+# Release builds: --build-arg REQUIRE_BUNDLED_MODEL=1 fails the build when model/assets/default.safetensors
+# is missing (without it the server falls back to a random-weight model and says so loudly).
+#
+# scripts/validate_deploy.sh --venv runs this file's pip install lines in a clean virtualenv (no Docker needed).
+
+ARG BASE_IMAGE=nvidia/cuda:12.6.3-runtime-ubuntu24.04
+
+# ------------------------------------------------------------------------------------------ base
+FROM ${BASE_IMAGE} AS base
+ENV DEBIAN_FRONTEND=noninteractive \
+    PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    VIRTUAL_ENV=/opt/venv \
+    PATH=/opt/venv/bin:$PATH
+# Python: the CUDA images have none (Ubuntu 24.04 -> python3.12), python:*-slim has one.
+# libglib2.0-0 is needed by OpenCV's headless wheel.
+RUN set -eux; \
+    apt-get update; \
+    if ! command -v python3 >/dev/null; then \
+        apt-get install -y --no-install-recommends python3 python3-venv; \
+    else \
+        python3 -m venv --help >/dev/null; \
+    fi; \
+    apt-get install -y --no-install-recommends libglib2.0-0 ca-certificates; \
+    rm -rf /var/lib/apt/lists/*; \
+    groupadd --system --gid 10001 crt6d; \
+    useradd --system --uid 10001 --gid crt6d --home-dir /home/crt6d --create-home --shell /usr/sbin/nologin crt6d
+
+# ----------------------------------------------------------------------------------------- build
+FROM base AS build
+# empty = torch from PyPI (CUDA wheels); https://download.pytorch.org/whl/cpu for the CPU variant
+ARG TORCH_INDEX_URL=
+ARG REQUIRE_BUNDLED_MODEL=0
+RUN python3 -m venv /opt/venv && pip install --upgrade pip setuptools wheel
+# torch first, from the chosen index, so the project's install below finds it satisfied
+RUN if [ -n "$TORCH_INDEX_URL" ]; then \
+        pip install --index-url "$TORCH_INDEX_URL" torch torchvision; \
+    fi
+WORKDIR /src
+COPY pyproject.toml README.md ./
+COPY model/ model/
+COPY service/ service/
+COPY client/ client/
+COPY proto/ proto/
+# a regular (non-editable) install: the bundled checkpoint travels as package data of crt6d.model
+RUN pip install ".[server]"
+RUN set -eu; \
+    python -c "import crt6d.service.main, crt6d.client, crt6d.proto.crt6d.v1.pose_service_pb2_grpc"; \
+    if python -c "from crt6d.model.checkpoint import default_checkpoint_path as p; raise SystemExit(0 if p().exists() else 1)"; then \
+        echo "bundled model: present"; \
+    elif [ "$REQUIRE_BUNDLED_MODEL" = "1" ]; then \
+        echo "bundled model missing (model/assets/default.safetensors)" >&2; exit 1; \
+    else \
+        echo "WARNING: no bundled model; the server will serve random weights unless --checkpoint is given" >&2; \
+    fi
+
+# --------------------------------------------------------------------------------------- runtime
+FROM base AS runtime
+COPY --from=build /opt/venv /opt/venv
+USER crt6d:crt6d
+WORKDIR /home/crt6d
+EXPOSE 8080 50051
+# ready = weights loaded + warm-up batch ran + not draining (the start period covers loading)
+HEALTHCHECK --interval=15s --timeout=3s --start-period=120s --retries=3 \
+    CMD python -c "import sys, urllib.request; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8080/readyz', timeout=2).status == 200 else 1)"
+# SIGTERM drains (readiness off, in-flight work finishes within --grace-s); docker stop waits 10 s by default,
+# so stop with: docker stop -t 20 <container>
+STOPSIGNAL SIGTERM
+CMD ["crt6d", "serve", "--host", "0.0.0.0", "--http-port", "8080", "--grpc-port", "50051"]

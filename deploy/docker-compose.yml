@@ -1,0 +1,98 @@
+# CRT-6D Serve + Prometheus + Grafana.
+#
+#   GPU host (NVIDIA container toolkit):  docker compose -f deploy/docker-compose.yml --profile gpu up --build
+#   CPU only:                             docker compose -f deploy/docker-compose.yml --profile cpu up --build
+#
+# REST http://localhost:8080 (OpenAPI at /docs), gRPC localhost:50051, Prometheus http://localhost:9090,
+# Grafana http://localhost:3000 (admin / admin; dashboard "CRT-6D Serve" is provisioned).
+# Both service variants answer as `service` on the compose network, the name Prometheus scrapes.
+# Server flags: the `command` below (see `crt6d serve --help`); a trained checkpoint: mount it and add
+# --checkpoint /models/<file>.safetensors.
+
+name: crt6d
+
+x-service: &service
+  image: crt6d:${CRT6D_TAG:-latest}
+  restart: unless-stopped
+  ports:
+    - "8080:8080"
+    - "50051:50051"
+  # SIGTERM drains: readiness off, in-flight requests finish within --grace-s (10 s), then exit
+  stop_signal: SIGTERM
+  stop_grace_period: 20s
+  command: >-
+    crt6d serve --host 0.0.0.0 --http-port 8080 --grpc-port 50051
+    --max-batch-size 16 --max-delay-ms 5 --max-queue 256 --grace-s 10
+  healthcheck:
+    test: ["CMD", "python", "-c", "import sys, urllib.request; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8080/readyz', timeout=2).status == 200 else 1)"]
+    interval: 15s
+    timeout: 3s
+    start_period: 120s
+    retries: 3
+
+services:
+  service:
+    <<: *service
+    profiles: ["gpu"]
+    image: crt6d:${CRT6D_TAG:-gpu}
+    build:
+      context: ..
+      dockerfile: Dockerfile
+      args:
+        BASE_IMAGE: nvidia/cuda:12.6.3-runtime-ubuntu24.04
+    deploy:
+      resources:
+        reservations:
+          devices:
+            - driver: nvidia
+              count: 1
+              capabilities: [gpu]
+
+  service-cpu:
+    <<: *service
+    profiles: ["cpu"]
+    image: crt6d:${CRT6D_TAG:-cpu}
+    build:
+      context: ..
+      dockerfile: Dockerfile
+      args:
+        BASE_IMAGE: python:3.11-slim
+        TORCH_INDEX_URL: https://download.pytorch.org/whl/cpu
+    networks:
+      default:
+        aliases: [service]
+
+  prometheus:
+    image: prom/prometheus:v2.53.0
+    restart: unless-stopped
+    command:
+      - --config.file=/etc/prometheus/prometheus.yml
+      - --storage.tsdb.retention.time=7d
+      - --web.enable-lifecycle
+    ports:
+      - "9090:9090"
+    volumes:
+      - ./prometheus/prometheus.yml:/etc/prometheus/prometheus.yml:ro
+      - ./prometheus/rules.yml:/etc/prometheus/rules.yml:ro
+      - prometheus-data:/prometheus
+
+  grafana:
+    image: grafana/grafana:11.1.0
+    restart: unless-stopped
+    depends_on: [prometheus]
+    environment:
+      GF_SECURITY_ADMIN_USER: admin
+      GF_SECURITY_ADMIN_PASSWORD: ${GRAFANA_ADMIN_PASSWORD:-admin}
+      GF_AUTH_ANONYMOUS_ENABLED: "true"
+      GF_AUTH_ANONYMOUS_ORG_ROLE: Viewer
+      GF_DASHBOARDS_DEFAULT_HOME_DASHBOARD_PATH: /var/lib/grafana/dashboards/crt6d.json
+    ports:
+      - "3000:3000"
+    volumes:
+      - ./grafana/provisioning:/etc/grafana/provisioning:ro
+      - ./grafana/dashboards:/var/lib/grafana/dashboards:ro
+      - grafana-data:/var/lib/grafana
+
+volumes:
+  prometheus-data:
+  grafana-data:

@@ -1,0 +1,21 @@
+# Server flags of `crt6d serve` as environment variables; deployment.yaml passes each one to the
+# matching flag ($(VAR) expansion in args). tests/test_deploy.py parses the resulting command line with
+# crt6d serve's own argument parser.
+apiVersion: v1
+kind: ConfigMap
+metadata:
+  name: crt6d-config
+  labels:
+    app.kubernetes.io/name: crt6d
+    app.kubernetes.io/component: pose-service
+data:
+  CRT6D_DEVICE: "cuda"
+  CRT6D_PRECISION: "auto"
+  CRT6D_MAX_BATCH_SIZE: "32"
+  CRT6D_MAX_DELAY_MS: "4"
+  CRT6D_MAX_QUEUE: "512"
+  CRT6D_MAX_IMAGE_BYTES: "16777216"
+  CRT6D_MAX_DETECTIONS: "64"
+  # SIGTERM drain budget; terminationGracePeriodSeconds = preStop sleep (5) + this + 5 s margin
+  CRT6D_GRACE_S: "10"
+  CRT6D_LOG_LEVEL: "info"
