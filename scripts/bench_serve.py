@@ -1,0 +1,232 @@
+"""Benchmark the served model: crops/s and p50/p99 latency against client concurrency, REST and gRPC,
+with dynamic batching on and off (max batch 1), beside the offline model's crops/s at the same batch size.
+
+    python scripts/bench_serve.py                       # random-weight cpu preset, 5 s per cell
+    python scripts/bench_serve.py --checkpoint m.safetensors --duration 10 --concurrency 1 4 16 64
+
+The server is a real ``crt6d serve`` subprocess (so client and server do not share a GIL); clients are
+asyncio (httpx / grpc.aio) in this process, sending the bundled sample image with ``--detections`` boxes
+per request (request bodies are built once). The offline column times ``Engine.run_batch`` (crop tensors
+in, poses out; no image decoding or cropping) in this process, with the server stopped. Prints a markdown
+table. Throughput depends on the machine: say which one when you quote it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import base64
+import json
+import platform
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLES = ROOT / "client" / "samples"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _payload(n_det: int) -> tuple[bytes, dict]:
+    png = (SAMPLES / "sample.png").read_bytes()
+    req = json.loads((SAMPLES / "sample_request.json").read_text())
+    dets = [dict(req["detections"][i % len(req["detections"])]) for i in range(n_det)]
+    for i, d in enumerate(dets):  # distinct crops
+        d["bbox"] = [d["bbox"][0] + i, d["bbox"][1], d["bbox"][2], d["bbox"][3]]
+    return png, {"camera": req["camera"], "detections": dets, "options": {}}
+
+
+def _grpc_request(png: bytes, meta: dict):
+    from crt6d.proto.crt6d.v1 import pose_pb2
+
+    msg = pose_pb2.EstimateRequest(encoded=png, camera=pose_pb2.Camera(k=meta["camera"]["K"]))
+    for d in meta["detections"]:
+        msg.detections.add(obj_id=d["obj_id"], bbox=d["bbox"])
+    return msg
+
+
+async def _cell(transport: str, http_url: str, grpc_target: str, png: bytes, meta: dict, clients: int,
+                duration: float) -> dict:
+    import grpc
+    import httpx
+
+    from crt6d.proto.crt6d.v1 import pose_service_pb2_grpc
+
+    body = json.dumps({**meta, "image": base64.b64encode(png).decode()}).encode()
+    msg = _grpc_request(png, meta)
+    lat: list[float] = []
+    errors = 0
+    async with httpx.AsyncClient(base_url=http_url, timeout=60,
+                                 limits=httpx.Limits(max_connections=clients + 4)) as http, \
+            grpc.aio.insecure_channel(grpc_target) as ch:
+        stub = pose_service_pb2_grpc.PoseEstimatorStub(ch)
+
+        async def once() -> bool:
+            if transport == "rest":
+                r = await http.post("/v1/estimate", content=body, headers={"content-type": "application/json"})
+                return r.status_code == 200
+            try:
+                await stub.Estimate(msg, timeout=60)
+                return True
+            except grpc.aio.AioRpcError:
+                return False
+
+        async def worker(stop_at: float, record: bool) -> None:
+            nonlocal errors
+            while time.monotonic() < stop_at:
+                t0 = time.perf_counter()
+                ok = await once()
+                if record:
+                    lat.append(time.perf_counter() - t0) if ok else None
+                    errors += 0 if ok else 1
+
+        warm = time.monotonic() + min(1.0, duration / 3)
+        await asyncio.gather(*[worker(warm, False) for _ in range(clients)])
+        before = _model_stats((await http.get("/metrics")).text)
+        t0 = time.monotonic()
+        await asyncio.gather(*[worker(t0 + duration, True) for _ in range(clients)])
+        elapsed = time.monotonic() - t0
+        after = _model_stats((await http.get("/metrics")).text)
+    n = len(lat)
+    return {
+        "requests_per_s": n / elapsed,
+        "crops_per_s": n * len(meta["detections"]) / elapsed,
+        "p50_ms": float(np.percentile(lat, 50) * 1e3) if n else float("nan"),
+        "p99_ms": float(np.percentile(lat, 99) * 1e3) if n else float("nan"),
+        "errors": errors,
+        "model_busy": (after[0] - before[0]) / elapsed,  # share of wall time inside encode + decode
+        "mean_batch": (after[2] - before[2]) / max(after[1] - before[1], 1),
+    }
+
+
+def _model_stats(text: str) -> tuple[float, float, float]:
+    """(seconds in backbone + refiners, batches, crops) from the server's /metrics."""
+    busy = batches = crops = 0.0
+    for line in text.splitlines():
+        if line.startswith("crt6d_stage_duration_seconds_sum") and ('"backbone"' in line or '"refiners"' in line):
+            busy += float(line.rsplit(" ", 1)[1])
+        elif line.startswith("crt6d_batch_size_count"):
+            batches = float(line.rsplit(" ", 1)[1])
+        elif line.startswith("crt6d_batch_size_sum"):
+            crops = float(line.rsplit(" ", 1)[1])
+    return busy, batches, crops
+
+
+def _offline(checkpoint: Path, batch: int, threads: int, seconds: float) -> float:
+    """Model crops/s at ``batch`` through Engine.run_batch (what the batcher calls)."""
+    import torch
+
+    from crt6d.service.engine import load_engine
+    from crt6d.service.schemas import CropJob
+
+    torch.set_num_threads(threads)
+    eng = load_engine(checkpoint, device="cpu")
+    s = eng.input_size
+    rng = np.random.default_rng(0)
+    K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]])
+    jobs = [CropJob(crop=rng.integers(0, 255, (s, s, 3), dtype=np.uint8), obj_idx=i % len(eng.objects.obj_ids),
+                    box=np.array([320.0, 240.0, 120.0]), K=K, n_iter=eng.n_refiners) for i in range(batch)]
+    for _ in range(3):
+        eng.run_batch(jobs)
+    n, t0 = 0, time.monotonic()
+    while time.monotonic() - t0 < seconds:
+        eng.run_batch(jobs)
+        n += batch
+    return n / (time.monotonic() - t0)
+
+
+def _start_server(checkpoint: Path, max_batch: int, delay_ms: float, threads: int) -> tuple[subprocess.Popen, str, str]:
+    import httpx
+
+    hp, gp = _free_port(), _free_port()
+    cmd = [sys.executable, "-m", "crt6d.client.cli", "serve", "--checkpoint", str(checkpoint), "--host", "127.0.0.1",
+           "--http-port", str(hp), "--grpc-port", str(gp), "--device", "cpu", "--torch-threads", str(threads),
+           "--max-batch-size", str(max_batch), "--max-delay-ms", str(delay_ms), "--max-queue", "4096",
+           "--log-level", "warning"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    url = f"http://127.0.0.1:{hp}"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"server exited: {proc.stderr.read()}")
+        try:
+            if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
+                return proc, url, f"127.0.0.1:{gp}"
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    proc.kill()
+    raise RuntimeError("server did not become ready")
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--checkpoint", type=Path, help="default: a random-weight cpu-preset checkpoint")
+    p.add_argument("--preset", default="cpu", help="preset of the random checkpoint")
+    p.add_argument("--duration", type=float, default=5.0, help="seconds measured per cell")
+    p.add_argument("--concurrency", type=int, nargs="+", default=[1, 4, 16, 64])
+    p.add_argument("--transports", nargs="+", default=["rest", "grpc"], choices=["rest", "grpc"])
+    p.add_argument("--detections", type=int, default=5, help="crops per request")
+    p.add_argument("--max-batch-size", type=int, default=16)
+    p.add_argument("--max-delay-ms", type=float, default=5.0)
+    p.add_argument("--threads", type=int, default=2, help="torch threads (server and offline)")
+    p.add_argument("--json", type=Path, help="also write the rows as JSON")
+    args = p.parse_args(argv)
+
+    ckpt = args.checkpoint
+    if ckpt is None:
+        from crt6d.model.checkpoint import make_random_checkpoint
+
+        ckpt = make_random_checkpoint(Path(tempfile.mkdtemp()) / f"random-{args.preset}.safetensors", preset=args.preset)
+    png, meta = _payload(args.detections)
+    modes = [("on", args.max_batch_size, args.max_delay_ms), ("off", 1, 0.0)]
+    offline = {b: _offline(ckpt, b, args.threads, max(2.0, args.duration / 2)) for b in sorted({m[1] for m in modes})}
+    rows = []
+    for mode, batch, delay in modes:
+        proc, url, target = _start_server(ckpt, batch, delay, args.threads)
+        try:
+            for transport in args.transports:
+                for c in args.concurrency:
+                    r = asyncio.run(_cell(transport, url, target, png, meta, c, args.duration))
+                    rows.append({"transport": transport, "batching": mode, "max_batch": batch, "clients": c, **r,
+                                 "offline_crops_per_s": offline[batch]})
+                    print(f"  {transport} batching={mode} clients={c}: {r['crops_per_s']:.1f} crops/s", file=sys.stderr)
+        finally:
+            _stop(proc)
+
+    print(f"\nmachine: {platform.processor() or platform.machine()}, {platform.system()}, torch threads {args.threads}; "
+          f"{args.detections} crops/request; {args.duration:g} s per cell; checkpoint {Path(ckpt).name}\n")
+    print("| transport | batching | clients | req/s | crops/s | p50 ms | p99 ms | errors | mean batch | model busy "
+          "| offline crops/s (batch) | served / offline |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r['transport']} | {r['batching']} (max {r['max_batch']}) | {r['clients']} | {r['requests_per_s']:.1f} | "
+              f"{r['crops_per_s']:.1f} | {r['p50_ms']:.1f} | {r['p99_ms']:.1f} | {r['errors']} | "
+              f"{r['mean_batch']:.1f} | {100 * r['model_busy']:.0f}% | "
+              f"{r['offline_crops_per_s']:.1f} ({r['max_batch']}) | {100 * r['crops_per_s'] / r['offline_crops_per_s']:.0f}% |")
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
