@@ -3,10 +3,12 @@
 # CRT-6D Serve: REST on :8080, gRPC on :50051, Prometheus metrics on :8080/metrics.
 #
 # GPU host (default; needs the NVIDIA container toolkit, run with --gpus all). PyPI torch wheels bring their
-# own CUDA libraries, so the base image only provides the runtime userland; the host driver must support
-# the CUDA version of the torch wheel (see torch.version.cuda):
+# own CUDA libraries (torch 2.15 from PyPI: CUDA 13, host driver >= 580); keep BASE_IMAGE's CUDA version at
+# the wheel's (python -c "import torch; print(torch.version.cuda)"):
 #   docker build -t crt6d:gpu .
 #   docker run --gpus all -p 8080:8080 -p 50051:50051 crt6d:gpu
+# Older driver (CUDA 12): add --build-arg BASE_IMAGE=nvidia/cuda:12.6.3-runtime-ubuntu24.04
+#   --build-arg TORCH_INDEX_URL=https://download.pytorch.org/whl/cu126
 #
 # CPU variant (python:3.11-slim and PyTorch's CPU-only wheels, ~10x smaller than the CUDA wheels):
 #   docker build -t crt6d:cpu \
@@ -20,7 +22,7 @@
 #
 # scripts/validate_deploy.sh --venv runs this file's pip install lines in a clean virtualenv (no Docker needed).
 
-ARG BASE_IMAGE=nvidia/cuda:12.6.3-runtime-ubuntu24.04
+ARG BASE_IMAGE=nvidia/cuda:13.0.0-runtime-ubuntu24.04
 
 # ------------------------------------------------------------------------------------------ base
 FROM ${BASE_IMAGE} AS base

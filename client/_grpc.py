@@ -190,6 +190,49 @@ def _channel_args(tls: TLSConfig | None, options: Sequence[tuple[str, object]]) 
     return args + list(options)
 
 
+# grpc.health.v1 without the grpcio-health-checking package (a server extra): the two messages are tiny.
+HEALTH_CHECK_METHOD = "/grpc.health.v1.Health/Check"
+HEALTH_SERVING = 1
+
+
+def _encode_health_request(service: str) -> bytes:
+    data = service.encode()
+    if not data:
+        return b""
+    n, out = len(data), bytearray(b"\x0a")  # field 1, length-delimited
+    while n >= 0x80:
+        out.append((n & 0x7F) | 0x80)
+        n >>= 7
+    out.append(n)
+    return bytes(out) + data
+
+
+def _decode_health_status(data: bytes) -> int:
+    """``HealthCheckResponse.status`` (field 1, varint); 0 (UNKNOWN) when absent."""
+    i = 0
+    while i < len(data):
+        key = data[i]
+        i += 1
+        if key == 0x08:
+            value, shift = 0, 0
+            while i < len(data):
+                b = data[i]
+                i += 1
+                value |= (b & 0x7F) << shift
+                shift += 7
+                if not b & 0x80:
+                    return value
+            return 0
+        return 0  # unexpected field: treat as unknown
+    return 0
+
+
+def _health_callable(channel):
+    return channel.unary_unary(
+        HEALTH_CHECK_METHOD, request_serializer=_encode_health_request, response_deserializer=_decode_health_status
+    )
+
+
 def _budget(call_timeout, default: Timeout) -> float | None:
     return default.request if call_timeout is _DEFAULT else call_timeout
 
@@ -275,15 +318,10 @@ class GrpcClient(_GrpcBase):
 
     def ready(self, *, timeout: float = 2.0, service: str = "") -> bool:
         """``grpc.health.v1.Health/Check`` says SERVING (no retries). ``service`` "" = the whole server."""
-        from grpc_health.v1 import health_pb2, health_pb2_grpc  # grpcio-health-checking (server extra)
-
         try:
-            out = health_pb2_grpc.HealthStub(self._channel).Check(
-                health_pb2.HealthCheckRequest(service=service), timeout=timeout
-            )
+            return _health_callable(self._channel)(service, timeout=timeout) == HEALTH_SERVING
         except grpc.RpcError:
             return False
-        return out.status == health_pb2.HealthCheckResponse.SERVING
 
     def stream(
         self, requests: Iterable[EstimateRequest], *, timeout: float | None = None
@@ -379,15 +417,10 @@ class AsyncGrpcClient(_GrpcBase):
         return await self._call(attempt, timeout)
 
     async def ready(self, *, timeout: float = 2.0, service: str = "") -> bool:
-        from grpc_health.v1 import health_pb2, health_pb2_grpc
-
         try:
-            out = await health_pb2_grpc.HealthStub(self._channel).Check(
-                health_pb2.HealthCheckRequest(service=service), timeout=timeout
-            )
+            return await _health_callable(self._channel)(service, timeout=timeout) == HEALTH_SERVING
         except grpc.RpcError:
             return False
-        return out.status == health_pb2.HealthCheckResponse.SERVING
 
     async def stream(
         self,

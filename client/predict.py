@@ -32,7 +32,7 @@ SAMPLES = Path(__file__).resolve().parent / "samples"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="crt6d predict", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="crt6d predict", description=__doc__.split("\n\n")[0].replace("``", ""))
     p.add_argument("--server", required=True, help="http://host:8080 (REST) or grpc://host:50051 (gRPC)")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--image", help="image file (PNG/JPEG), sent as is")

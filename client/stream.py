@@ -77,7 +77,7 @@ def percentile(values: Sequence[float], q: float) -> float:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="crt6d stream", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="crt6d stream", description=__doc__.split("\n\n")[0].replace("``", ""))
     p.add_argument("--server", required=True, help="host:port or grpc(s)://host:port of the gRPC endpoint")
     p.add_argument("--frames", required=True, help="directory of images, or a video file")
     p.add_argument("--camera", required=True, help="camera JSON (fx, fy, cx, cy or K[9]; BOP scene_camera.json)")

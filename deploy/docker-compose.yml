@@ -39,7 +39,7 @@ services:
       context: ..
       dockerfile: Dockerfile
       args:
-        BASE_IMAGE: nvidia/cuda:12.6.3-runtime-ubuntu24.04
+        BASE_IMAGE: nvidia/cuda:13.0.0-runtime-ubuntu24.04
     deploy:
       resources:
         reservations:
