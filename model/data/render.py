@@ -69,12 +69,28 @@ uniform vec3 u_ambient;
 uniform int u_n_lights;
 uniform vec3 u_light_dir[4];   // towards the light, camera frame, unit
 uniform vec3 u_light_col[4];
+uniform bool u_shadow;          // light 0 casts shadows from the shadow map
+uniform sampler2D u_shadow_map;
+uniform mat4 u_light_vp;        // camera -> light clip (orthographic)
+uniform float u_shadow_texel;
+uniform float u_shadow_strength;
 in vec3 v_pos;
 in vec3 v_normal;
 in vec3 v_color;
 in vec2 v_uv;
 layout(location = 0) out vec4 f_color;
 layout(location = 1) out vec2 f_zid;
+float shadowed(vec3 N) {
+    vec3 p = (u_light_vp * vec4(v_pos, 1.0)).xyz * 0.5 + 0.5;
+    if (p.x <= 0.0 || p.x >= 1.0 || p.y <= 0.0 || p.y >= 1.0 || p.z >= 1.0) return 0.0;
+    float ndl = max(dot(N, u_light_dir[0]), 0.0);
+    float bias = u_shadow_texel * (1.5 + 3.0 * sqrt(1.0 - ndl * ndl) / max(ndl, 0.2));
+    float s = 0.0;
+    for (int i = -1; i <= 1; ++i)
+        for (int j = -1; j <= 1; ++j)
+            s += (p.z - bias > texture(u_shadow_map, p.xy + vec2(i, j) * u_shadow_texel).r) ? 1.0 : 0.0;
+    return s / 9.0;
+}
 void main() {
     vec3 albedo = v_color;
     if (u_use_tex) albedo *= texture(u_tex, v_uv).rgb;
@@ -88,7 +104,8 @@ void main() {
         float ndl = max(dot(N, L), 0.0);
         vec3 H = normalize(L + V);
         float s = ndl > 0.0 ? pow(max(dot(N, H), 0.0), u_shininess) : 0.0;
-        c += u_light_col[i] * (albedo * ndl + u_spec * s);
+        float lit = (i == 0 && u_shadow && ndl > 0.0) ? 1.0 - u_shadow_strength * shadowed(N) : 1.0;
+        c += lit * u_light_col[i] * (albedo * ndl + u_spec * s);
     }
     f_color = vec4(c, 1.0);
     f_zid = vec2(v_pos.z, u_id);
@@ -165,6 +182,7 @@ class DrawItem:
     shininess: float = 16.0
     texture: str | None = None
     two_sided: bool = False
+    casts_shadow: bool = True
 
 
 @dataclasses.dataclass
@@ -174,6 +192,10 @@ class Lighting:
     ambient: tuple[float, float, float] = (0.3, 0.3, 0.3)
     directions: Sequence[Sequence[float]] = ((0.0, -0.5, -1.0),)
     colors: Sequence[Sequence[float]] = ((0.8, 0.8, 0.8),)
+    # light 0 casts shadows of the items with ``casts_shadow`` inside the sphere (camera frame, mm)
+    shadow_centre: Sequence[float] | None = None
+    shadow_radius: float = 500.0
+    shadow_strength: float = 1.0
 
 
 @dataclasses.dataclass
@@ -225,6 +247,11 @@ class Renderer:
         self._mask_tex = ctx.renderbuffer(self._mask_size, 1, dtype="f1")
         self._mask_depth = ctx.depth_renderbuffer(self._mask_size)
         self.mask_fbo = ctx.framebuffer([self._mask_tex], self._mask_depth)
+        self._shadow_size = 1024
+        self._shadow_tex = ctx.depth_texture((self._shadow_size, self._shadow_size))
+        self._shadow_tex.compare_func = ""
+        self._shadow_tex.repeat_x = self._shadow_tex.repeat_y = False
+        self.shadow_fbo = ctx.framebuffer(depth_attachment=self._shadow_tex)
         quad = np.array([-1, -1, 1, -1, -1, 1, 1, 1], np.float32)
         self._bg_vbo = ctx.buffer(quad.tobytes())
         self._bg_vao = ctx.vertex_array(self.bg_prog, [(self._bg_vbo, "2f", "in_xy")])
@@ -299,6 +326,7 @@ class Renderer:
         texture (stretched to the image, depth 0, id 0) or black."""
         a = self.ssaa
         W, H = self.width * a, self.height * a
+        light_vp = self._shadow_pass(items, lighting) if lighting.shadow_centre is not None else None
         Ks = np.asarray(K, np.float64).copy()
         Ks[:2] *= a
         Ks[0, 2] += (a - 1) / 2
@@ -330,6 +358,13 @@ class Renderer:
         p["u_n_lights"].value = n_l
         p["u_ambient"].value = tuple(float(x) for x in lighting.ambient)
         self._set(p, "u_tex", 0)
+        p["u_shadow"].value = light_vp is not None
+        if light_vp is not None:
+            self._shadow_tex.use(1)
+            p["u_shadow_map"].value = 1
+            p["u_light_vp"].write(self._gl_matrix(light_vp))
+            p["u_shadow_texel"].value = 1.0 / self._shadow_size
+            p["u_shadow_strength"].value = float(lighting.shadow_strength)
         for it in items:
             vao = self._meshes[it.key][2]
             p["u_mv"].write(self._gl_matrix(it.pose))
@@ -354,6 +389,31 @@ class Renderer:
         depth = np.ascontiguousarray(zid[..., 0])
         inst = np.rint(zid[..., 1]).astype(np.int32)
         return RenderOutput(np.ascontiguousarray(rgb, dtype=np.float32), depth, inst)
+
+    def _shadow_pass(self, items: Sequence[DrawItem], lighting: Lighting) -> np.ndarray:
+        """Depth map of the shadow casters seen from light 0 (orthographic); -> camera->light clip."""
+        L = np.asarray(lighting.directions[0], np.float64)
+        f = -L / np.linalg.norm(L)  # the light travels along f
+        helper = np.array([0.0, 1.0, 0.0]) if abs(f[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+        x = np.cross(helper, f)
+        x /= np.linalg.norm(x)
+        y = np.cross(f, x)
+        c = np.asarray(lighting.shadow_centre, np.float64)
+        r = float(lighting.shadow_radius)
+        V = np.eye(4)
+        V[:3, :3] = np.stack([x, y, f]) / r
+        V[:3, 3] = -V[:3, :3] @ c
+        ctx = self.ctx
+        self.shadow_fbo.use()
+        ctx.viewport = (0, 0, self._shadow_size, self._shadow_size)
+        self.shadow_fbo.clear(depth=1.0)
+        ctx.enable(ctx.DEPTH_TEST)
+        self.mask_prog["u_proj"].write(self._gl_matrix(V))
+        for it in items:
+            if it.casts_shadow:
+                self.mask_prog["u_mv"].write(self._gl_matrix(it.pose))
+                self._meshes[it.key][3].render()
+        return V
 
     def render_masks(self, items: Sequence[DrawItem], K: np.ndarray) -> list[MaskOutput]:
         """Full silhouette of every item rendered alone at the output resolution (exact, no AA)."""

@@ -109,7 +109,7 @@ class SynthConfig:
     distance_range: tuple[float, float] = (346.0, 1500.0)
     elevation_range: tuple[float, float] = (0.0, 89.0)
     targets_range: tuple[int, int] | None = None  # default: (min(3, N), min(N, 10))
-    distractors_range: tuple[int, int] = (3, 10)
+    distractors_range: tuple[int, int] = (4, 14)
     min_visib_target: float = 0.1  # test_targets_bop19.json lists instances at least this visible
 
     def __post_init__(self) -> None:
@@ -206,12 +206,13 @@ def _bbox(mask: np.ndarray) -> list[int]:
     return [x0, y0, int(xs.max()) - x0 + 1, int(ys.max()) - y0 + 1]
 
 
-def _lighting(rng: np.random.Generator, R_w2c: np.ndarray) -> Lighting:
+def _lighting(rng: np.random.Generator, T_w2c: np.ndarray, centre: np.ndarray, radius: float) -> Lighting:
+    R_w2c = T_w2c[:3, :3]
     n = int(rng.integers(1, 5))
     temp = rng.uniform(0, 1)
     dirs, cols = [], []
     total = rng.uniform(0.55, 1.35)
-    weights = rng.dirichlet(np.ones(n) * 0.8)
+    weights = np.sort(rng.dirichlet(np.ones(n) * 0.8))[::-1]  # light 0 (shadows) is the strongest
     for i in range(n):
         if i == n - 1 and n > 1 and rng.random() < 0.3:
             d_c = np.array([rng.normal(0, 0.2), rng.normal(0, 0.2), -1.0])  # light at the camera
@@ -223,7 +224,9 @@ def _lighting(rng: np.random.Generator, R_w2c: np.ndarray) -> Lighting:
         cols.append(tuple(float(x) for x in (_WARM * (1 - t) + _COOL * t) * total * weights[i]))
     t_a = np.clip(temp + rng.normal(0, 0.2), 0, 1)
     amb = (_WARM * (1 - t_a) + _COOL * t_a) * rng.uniform(0.08, 0.45)
-    return Lighting(tuple(float(x) for x in amb), dirs, cols)
+    shadow_c = T_w2c[:3, :3] @ centre + T_w2c[:3, 3]
+    return Lighting(tuple(float(x) for x in amb), dirs, cols, shadow_centre=tuple(float(x) for x in shadow_c),
+                    shadow_radius=radius, shadow_strength=float(rng.uniform(0.5, 1.0)))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -288,6 +291,7 @@ def render_scene(cfg: SynthConfig, scene_id: int) -> dict:
 
     # static props: table, optional marker board, walls, far background
     static: list[DrawItem] = []
+    walls: dict[int, tuple[np.ndarray, float]] = {}  # static index -> (inward normal, distance)
     size = rng.uniform(1200, 2600)
     table, uv = _plane(size, size, rng.uniform(120, 900), rng)
     tex = marker_board(rng, 512) if rng.random() < 0.2 else random_texture(rng, 512)
@@ -295,7 +299,8 @@ def render_scene(cfg: SynthConfig, scene_id: int) -> dict:
     ren.add_texture("scene/table", tex)
     T = np.eye(4)
     T[:2, 3] = centre[:2] + rng.normal(0, 150, 2)
-    static.append(DrawItem("scene/table", T, 0, texture="scene/table", two_sided=True, **_material(rng, 0.3)))
+    static.append(DrawItem("scene/table", T, 0, texture="scene/table", two_sided=True, casts_shadow=False,
+                           **_material(rng, 0.3)))
     if rng.random() < 0.4:
         side = rng.uniform(300, 600)
         board, uv = _plane(side, side, side, rng)
@@ -304,7 +309,8 @@ def render_scene(cfg: SynthConfig, scene_id: int) -> dict:
         T = np.eye(4)
         T[:3, :3] = _rz(rng.uniform(0, 2 * np.pi))
         T[:3, 3] = [centre[0] + rng.normal(0, 50), centre[1] + rng.normal(0, 50), 0.5]
-        static.append(DrawItem("scene/board", T, 0, texture="scene/board", two_sided=True, **_material(rng, 0.2)))
+        static.append(DrawItem("scene/board", T, 0, texture="scene/board", two_sided=True, casts_shadow=False,
+                               **_material(rng, 0.2)))
     for w in range(int(rng.integers(0, 4))):
         wall, uv = _plane(rng.uniform(1500, 4000), rng.uniform(1200, 3000), rng.uniform(150, 1500), rng)
         ren.add_mesh(f"scene/w{w}", wall, uv)
@@ -316,13 +322,16 @@ def render_scene(cfg: SynthConfig, scene_id: int) -> dict:
         T[:3, :3] = Rw
         T[:3, 3] = centre - n_in * dist
         T[2, 3] = 600.0
-        static.append(DrawItem(f"scene/w{w}", T, 0, texture=f"scene/w{w}", two_sided=True, **_material(rng, 0.3)))
+        static.append(DrawItem(f"scene/w{w}", T, 0, texture=f"scene/w{w}", two_sided=True, casts_shadow=False,
+                               **_material(rng, 0.3)))
+        walls[len(static) - 1] = (n_in, dist)
     ren.add_texture("scene/bg", random_texture(rng, 256))
     t_mats = [_material(rng, 0.5) for _ in targets]
     d_mats = [_material(rng, 0.8) for _ in distractors]
     bounds = [(poses_w[i][:3, 3] + poses_w[i][:3, :3] @ (0.5 * (v.min(0) + v.max(0))),
                0.5 * float(np.linalg.norm(v.max(0) - v.min(0)))) for i, v in enumerate(vsets)]
 
+    shadow_radius = max(float(np.linalg.norm(c - centre)) + r for c, r in bounds) + 20.0
     sdir = Path(cfg.out) / f"{scene_id:06d}"
     for sub in ("rgb", "depth", "mask", "mask_visib"):
         (sdir / sub).mkdir(parents=True, exist_ok=True)
@@ -333,8 +342,12 @@ def render_scene(cfg: SynthConfig, scene_id: int) -> dict:
         items = [DrawItem(f"obj/{o}", T_w2c @ poses_w[i], i + 1, **t_mats[i]) for i, o in enumerate(targets)]
         items += [DrawItem(f"scene/d{j}", T_w2c @ poses_w[len(targets) + j], 0, **d_mats[j])
                   for j in range(n_d)]
-        items += [dataclasses.replace(s, pose=T_w2c @ s.pose) for s in static]
-        light = _lighting(irng, T_w2c[:3, :3])
+        eye = -T_w2c[:3, :3].T @ T_w2c[:3, 3]
+        for k, s in enumerate(static):
+            if k in walls and float(np.dot(eye - centre, -walls[k][0])) > walls[k][1] - 50.0:
+                continue  # the camera stands behind this wall: leave it out of this view
+            items.append(dataclasses.replace(s, pose=T_w2c @ s.pose))
+        light = _lighting(irng, T_w2c, centre, shadow_radius)
         bg_gain = tuple(float(x) for x in irng.uniform(0.4, 1.1) * irng.uniform(0.9, 1.1, 3))
         out = ren.render(items, K, light, background="scene/bg", background_gain=bg_gain)
         rgb = apply_sensor(out.rgb, SensorParams.sample(irng), irng)
@@ -430,7 +443,17 @@ def generate(cfg: SynthConfig, workers: int = 2, progress: bool = True) -> dict:
     else:
         import multiprocessing as mp
 
-        with mp.get_context("spawn").Pool(min(workers, len(scene_ids))) as pool:
+        n_proc = min(workers, len(scene_ids))
+        # llvmpipe starts one raster thread per core in every process; split the cores instead
+        lp_threads = os.environ.get("LP_NUM_THREADS")
+        if lp_threads is None:
+            os.environ["LP_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) // n_proc))
+        try:
+            pool = mp.get_context("spawn").Pool(n_proc)
+        finally:
+            if lp_threads is None:
+                os.environ.pop("LP_NUM_THREADS", None)
+        with pool:
             for res in pool.imap_unordered(_run, [(cfg, s) for s in scene_ids]):
                 results.append(res)
                 bar.update(cfg.images_per_scene)

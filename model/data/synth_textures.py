@@ -58,8 +58,40 @@ def _coords(size: int):
     return x / size, y / size
 
 
+def _marker(rng, img: np.ndarray, x0: float, y0: float, side: float, bits: int = 4) -> None:
+    """Draw a square binary marker (black border + random bits) into a grey image."""
+    img[int(y0):int(y0 + side), int(x0):int(x0 + side)] = 20
+    code = rng.random((bits, bits)) < 0.5
+    step = side / (bits + 2)
+    for a in range(bits):
+        for b in range(bits):
+            if code[a, b]:
+                bx, by = x0 + (b + 1) * step, y0 + (a + 1) * step
+                img[int(by):int(by + step), int(bx):int(bx + step)] = 235
+
+
+def marker_frame(rng: np.random.Generator, size: int = 512) -> np.ndarray:
+    """LM-O-like board: a ring of markers around a white (or printed) centre."""
+    n = int(rng.integers(5, 9))
+    img = np.full((size, size), 235, np.uint8)
+    cell = size / n
+    for i in range(n):
+        for j in range(n):
+            if i in (0, n - 1) or j in (0, n - 1):
+                _marker(rng, img, j * cell + 0.12 * cell, i * cell + 0.12 * cell, 0.76 * cell, int(rng.integers(3, 6)))
+    rgb = np.repeat(img[..., None], 3, axis=2)
+    if rng.random() < 0.4:  # something printed in the middle
+        inner = _one_texture(rng, "shapes", int(size - 2.4 * cell))
+        o = int(1.2 * cell)
+        rgb[o:o + inner.shape[0], o:o + inner.shape[1]] = np.clip(inner * 255, 0, 255).astype(np.uint8)
+    return rgb
+
+
 def marker_board(rng: np.random.Generator, size: int = 512, squares: int | None = None) -> np.ndarray:
-    """Black-and-white board: a checker whose white squares hold random 4x4-bit markers."""
+    """Black-and-white board: a checker whose white squares hold random 4x4-bit markers, or (half of
+    the time, when ``squares`` is not given) a ring of markers like the LM-O board."""
+    if squares is None and rng.random() < 0.5:
+        return marker_frame(rng, size)
     n = int(squares or rng.integers(4, 11))
     cell = size / n
     img = np.full((size, size), 235, np.uint8)
