@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path as _Path
+
+# helpers shared with test_client_grpc.py (works with any pytest import mode)
+sys.path.insert(0, str(_Path(__file__).resolve().parent))
+
 import asyncio
 import datetime as dt
 import http.server

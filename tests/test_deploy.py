@@ -7,6 +7,12 @@ wheels, minutes); the test running it is opt-in with CRT6D_VALIDATE_VENV=1.
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path as _Path
+
+# helpers shared with test_client_live.py (works with any pytest import mode)
+sys.path.insert(0, str(_Path(__file__).resolve().parent))
+
 import json
 import os
 import re
