@@ -259,3 +259,20 @@ def test_labels_lmo(tmp_path):
     generate(cfg, workers=1, progress=False)
     stats = _check_dataset(Path(cfg.out), n_rays=60)
     assert stats["visible"] >= 4
+
+
+def test_physics_drop_rests_on_table_deterministically():
+    from crt6d.model.data.physics import drop_objects
+    from crt6d.model.data.procedural import procedural_objects
+
+    meshes, _ = procedural_objects()
+    vs = [m.vertices for m in meshes.values()]
+    a = drop_objects(vs, np.random.default_rng(5), spread=120.0)
+    b = drop_objects(vs, np.random.default_rng(5), spread=120.0)
+    for Ta, Tb, v in zip(a, b, vs):
+        np.testing.assert_array_equal(Ta, Tb)
+        np.testing.assert_allclose(Ta[:3, :3] @ Ta[:3, :3].T, np.eye(3), atol=1e-6)
+        w = v @ Ta[:3, :3].T + Ta[:3, 3]
+        assert -2.0 < w[:, 2].min() < 150.0  # on the table (or on another object), not through it
+    lowest = sorted(float((v @ T[:3, :3].T + T[:3, 3])[:, 2].min()) for T, v in zip(a, vs))
+    assert lowest[len(lowest) // 2] < 3.0  # most of them touch the table

@@ -70,7 +70,7 @@ uniform int u_n_lights;
 uniform vec3 u_light_dir[4];   // towards the light, camera frame, unit
 uniform vec3 u_light_col[4];
 uniform bool u_shadow;          // light 0 casts shadows from the shadow map
-uniform sampler2D u_shadow_map;
+uniform sampler2DShadow u_shadow_map;  // hardware compare + bilinear PCF
 uniform mat4 u_light_vp;        // camera -> light clip (orthographic)
 uniform float u_shadow_texel;
 uniform float u_shadow_strength;
@@ -85,11 +85,7 @@ float shadowed(vec3 N) {
     if (p.x <= 0.0 || p.x >= 1.0 || p.y <= 0.0 || p.y >= 1.0 || p.z >= 1.0) return 0.0;
     float ndl = max(dot(N, u_light_dir[0]), 0.0);
     float bias = u_shadow_texel * (1.5 + 3.0 * sqrt(1.0 - ndl * ndl) / max(ndl, 0.2));
-    float s = 0.0;
-    for (int i = -1; i <= 1; ++i)
-        for (int j = -1; j <= 1; ++j)
-            s += (p.z - bias > texture(u_shadow_map, p.xy + vec2(i, j) * u_shadow_texel).r) ? 1.0 : 0.0;
-    return s / 9.0;
+    return 1.0 - texture(u_shadow_map, vec3(p.xy, p.z - bias));
 }
 void main() {
     vec3 albedo = v_color;
@@ -249,7 +245,7 @@ class Renderer:
         self.mask_fbo = ctx.framebuffer([self._mask_tex], self._mask_depth)
         self._shadow_size = 1024
         self._shadow_tex = ctx.depth_texture((self._shadow_size, self._shadow_size))
-        self._shadow_tex.compare_func = ""
+        self._shadow_tex.compare_func = "<="
         self._shadow_tex.repeat_x = self._shadow_tex.repeat_y = False
         self.shadow_fbo = ctx.framebuffer(depth_attachment=self._shadow_tex)
         quad = np.array([-1, -1, 1, -1, -1, 1, 1, 1], np.float32)
