@@ -206,3 +206,42 @@ def test_lmo_gt_matches_projected_models():
             np.testing.assert_allclose(hi, [x + bw, y + bh], atol=2, err_msg=f"{im.key} gt {inst.gt_id}")
             n += 1
     assert n >= 70
+
+
+def test_show_draws_boxes_where_they_project(tmp_path):
+    """`crt6d show` on a one-object scene: the box corners' pixels are coloured, the rest stays black."""
+    from crt6d.client.overlay import box_corners, color_for
+    from crt6d.model.data import show
+
+    K = np.array([[300.0, 0, 80.0], [0, 300.0, 60.0], [0, 0, 1]])
+    R, t = _rot(0.3, -0.4, 0.2), np.array([5.0, -3.0, 500.0])
+    scene = tmp_path / "split" / "000001"
+    _dump(scene / "scene_camera.json", {"4": {"cam_K": K.ravel().tolist()}})
+    _dump(scene / "scene_gt.json", {"4": [{"cam_R_m2c": R.ravel().tolist(), "cam_t_m2c": t.tolist(), "obj_id": 7}]})
+    (scene / "rgb").mkdir()
+    cv2.imwrite(str(scene / "rgb" / "000004.png"), np.zeros((120, 160, 3), np.uint8))
+    info = {"diameter": 120.0, "min_x": -40, "min_y": -30, "min_z": -20, "size_x": 80, "size_y": 60, "size_z": 40}
+    _dump(tmp_path / "models" / "models_info.json", {"7": info})
+    out = tmp_path / "gt.png"
+    assert show.main(["--data", str(tmp_path / "split"), "--scene", "1", "--image", "4", "--out", str(out)]) == 0
+    img = cv2.imread(str(out))
+    uv = cv2.projectPoints(box_corners([-40, -30, -20], [80, 60, 40]), cv2.Rodrigues(R)[0], t, K, None)[0][:, 0]
+    col = np.array(color_for(7))
+    for u, v in uv:  # a corner pixel (3x3 neighbourhood) carries the object's colour
+        patch = img[int(round(v)) - 1:int(round(v)) + 2, int(round(u)) - 1:int(round(u)) + 2].reshape(-1, 3)
+        assert (np.abs(patch.astype(int) - col).sum(1) < 120).any(), (u, v)
+    assert (img[:8, -8:] == 0).all()  # far corner of the image untouched
+    assert show.main(["--data", str(tmp_path / "split"), "--scene", "1", "--image", "5", "--out", str(out)]) == 2
+
+
+@pytest.mark.lmo
+@pytest.mark.skipif(not (LMO / "real-dev").is_dir(), reason="../shared/lmo not present")
+def test_show_lmo(tmp_path):
+    from crt6d.model.data import show
+
+    out = tmp_path / "lmo.png"
+    assert show.main(["--data", str(LMO / "real-dev"), "--scene", "2", "--image", "3", "--out", str(out),
+                      "--n-keypoints", "8"]) == 0
+    img = cv2.imread(str(out))
+    assert img.shape == (480, 640, 3)
+    assert (img != cv2.imread(str(LMO / "real-dev" / "000002" / "rgb" / "000003.png"))).any(axis=2).mean() > 0.01
