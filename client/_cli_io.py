@@ -23,7 +23,7 @@ from .types import Camera, Detection
 MIN_VISIB_FRACT = 0.1
 
 
-def _load_json(path: str | Path) -> Any:
+def load_json(path: str | Path) -> Any:
     try:
         return json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError) as e:
@@ -44,13 +44,13 @@ def camera_from_json(data: Any, key: str | None = None) -> Camera:
 
 
 def load_camera(path: str | Path, key: str | None = None) -> Camera:
-    return camera_from_json(_load_json(path), key)
+    return camera_from_json(load_json(path), key)
 
 
 def _bop_detections(info_path: Path) -> dict[str, list[Detection]]:
-    info = _load_json(info_path)
+    info = load_json(info_path)
     gt_path = info_path.with_name("scene_gt.json")
-    gt = _load_json(gt_path) if gt_path.exists() else {}
+    gt = load_json(gt_path) if gt_path.exists() else {}
     out: dict[str, list[Detection]] = {}
     for im_id, entries in info.items():
         dets = []
@@ -70,10 +70,10 @@ def load_detection_table(path: str | Path) -> list[Detection] | dict[str, list[D
     """One list for every frame, or a mapping from frame key (stem / index) to its detections."""
     p = Path(path)
     if p.is_dir():
-        return {f.stem: _dets(_load_json(f)) for f in sorted(p.glob("*.json"))}
+        return {f.stem: _dets(load_json(f)) for f in sorted(p.glob("*.json"))}
     if p.name.endswith("scene_gt_info.json"):
         return _bop_detections(p)
-    data = _load_json(p)
+    data = load_json(p)
     if isinstance(data, dict) and "detections" not in data and data and all(
         isinstance(v, (list, dict)) for v in data.values()
     ):

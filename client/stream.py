@@ -23,7 +23,14 @@ from typing import Iterator, Sequence, TextIO
 
 import numpy as np
 
-from ._cli_io import add_connection_args, client_kwargs, detections_for, load_camera, load_detection_table
+from ._cli_io import (
+    load_json,
+    add_connection_args,
+    camera_from_json,
+    client_kwargs,
+    detections_for,
+    load_detection_table,
+)
 from ._exceptions import CRT6DError
 from .types import EstimateRequest, Options
 
@@ -100,6 +107,12 @@ def main(argv: Sequence[str] | None = None, stdout: TextIO | None = None) -> int
     args = build_parser().parse_args(argv)
     if args.server.startswith(("http://", "https://")):
         raise SystemExit("crt6d stream: streaming is gRPC only; pass host:port or grpc://host:port")
+    # read and check every input before the stream opens (errors inside the request iterator would
+    # surface as a cancelled stream)
+    if not Path(args.frames).exists():
+        raise SystemExit(f"crt6d stream: {args.frames} does not exist")
+    camera_data = load_json(args.camera)
+    camera_from_json(camera_data, None)
     table = load_detection_table(args.detections)
     options = Options(iterations=args.iterations, trace=args.trace)
     out_dir = Path(args.out) if args.out else None
@@ -118,7 +131,7 @@ def main(argv: Sequence[str] | None = None, stdout: TextIO | None = None) -> int
                 if delay > 0:
                     time.sleep(delay)
                 next_t = max(next_t + period, time.monotonic() - period)
-            camera = load_camera(args.camera, fr.stem)
+            camera = camera_from_json(camera_data, fr.stem)
             frames[fr.index] = fr
             cameras[fr.index] = camera
             yield EstimateRequest(

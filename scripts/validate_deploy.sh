@@ -51,6 +51,7 @@ cleanup() {
     rm -rf "$WORK"
 }
 trap cleanup EXIT
+trap 'echo "validate_deploy.sh: failed at line $LINENO" >&2' ERR
 
 echo "== build context copy (the Dockerfile's COPY lines) -> $WORK/src"
 mkdir -p "$WORK/src"
@@ -83,9 +84,10 @@ make_random_checkpoint("random.safetensors")
 ports = []
 for _ in range(2):
     s = socket.socket(); s.bind(("127.0.0.1", 0)); ports.append(s.getsockname()[1]); s.close()
-open("ports", "w").write(" ".join(map(str, ports)))
+open("ports", "w").write(" ".join(map(str, ports)) + "\n")
 PY
-read -r HTTP_PORT GRPC_PORT < ports
+read -r HTTP_PORT GRPC_PORT < ports || true
+[ -n "${GRPC_PORT:-}" ] || { echo "could not pick free ports" >&2; exit 1; }
 crt6d serve --checkpoint random.safetensors --host 127.0.0.1 --http-port "$HTTP_PORT" --grpc-port "$GRPC_PORT" \
     --torch-threads 1 --grace-s 2 >serve.log 2>&1 &
 SERVER_PID=$!
