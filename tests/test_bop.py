@@ -173,6 +173,14 @@ def test_targets_and_models_info(tiny):
     assert find_models_dir(tiny["root"] / "train", f) == f.parent
     with pytest.raises(FileNotFoundError):
         find_models_dir(tiny["root"], tiny["root"] / "train")
+    # `crt6d synth` layout: models_info.json beside the scenes and again in models/ with the meshes
+    split = tiny["root"] / "train"
+    _dump(split / "models_info.json", {"2": {"diameter": 1, "min_x": 0, "min_y": 0, "min_z": 0,
+                                             "size_x": 1, "size_y": 1, "size_z": 1}})
+    assert find_models_dir(split) == split
+    _dump(split / "models" / "models_info.json", {})
+    (split / "models" / "obj_000002.ply").write_text("ply\n")
+    assert find_models_dir(split) == split / "models"
 
 
 @pytest.mark.lmo

@@ -281,7 +281,8 @@ def find_models_dir(root: str | os.PathLike, explicit: str | os.PathLike | None 
     """The folder holding ``models_info.json`` for a dataset whose split folder (or root) is ``root``.
 
     Tried in order: ``explicit`` (a folder, or a models_info.json file -> its folder), ``root`` itself,
-    ``root/models``, ``root/../models``, ``root/../models_eval``. None when nothing is found.
+    ``root/models``, ``root/../models``, ``root/../models_eval``; a folder that also holds
+    ``obj_*.ply`` meshes wins over one with only ``models_info.json``. None when nothing is found.
     """
     if explicit is not None:
         p = Path(explicit)
@@ -290,10 +291,10 @@ def find_models_dir(root: str | os.PathLike, explicit: str | os.PathLike | None 
             raise FileNotFoundError(f"no models_info.json in {p}")
         return p
     root = Path(root)
-    for cand in (root, root / "models", root.parent / "models", root.parent / "models_eval"):
-        if (cand / "models_info.json").is_file():
-            return cand
-    return None
+    found = [c for c in (root, root / "models", root.parent / "models", root.parent / "models_eval")
+             if (c / "models_info.json").is_file()]
+    with_meshes = [c for c in found if any(c.glob("obj_*.ply"))]
+    return (with_meshes or found or [None])[0]
 
 
 # ----------------------------------------------------------------------------------------- dataset
