@@ -140,7 +140,7 @@ def _offline(checkpoint: Path, batch: int, threads: int, seconds: float) -> floa
     for _ in range(3):
         eng.run_batch(jobs)
     n, t0 = 0, time.monotonic()
-    while time.monotonic() - t0 < seconds:
+    while time.monotonic() - t0 < seconds or n < 5 * batch:
         eng.run_batch(jobs)
         n += batch
     return n / (time.monotonic() - t0)
@@ -199,9 +199,11 @@ def main(argv: list[str] | None = None) -> int:
         ckpt = make_random_checkpoint(Path(tempfile.mkdtemp()) / f"random-{args.preset}.safetensors", preset=args.preset)
     png, meta = _payload(args.detections)
     modes = [("on", args.max_batch_size, args.max_delay_ms), ("off", 1, 0.0)]
-    offline = {b: _offline(ckpt, b, args.threads, max(2.0, args.duration / 2)) for b in sorted({m[1] for m in modes})}
     rows = []
+    offline = {}
     for mode, batch, delay in modes:
+        # offline right before the served cells of the same batch size (the machine's load drifts)
+        offline[batch] = _offline(ckpt, batch, args.threads, max(2.0, args.duration))
         proc, url, target = _start_server(ckpt, batch, delay, args.threads)
         try:
             for transport in args.transports:
@@ -213,7 +215,10 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             _stop(proc)
 
-    print(f"\nmachine: {platform.processor() or platform.machine()}, {platform.system()}, torch threads {args.threads}; "
+    import os
+
+    print(f"\nmachine: {platform.machine()}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, "
+          f"torch threads {args.threads}; "
           f"{args.detections} crops/request; {args.duration:g} s per cell; checkpoint {Path(ckpt).name}\n")
     print("| transport | batching | clients | req/s | crops/s | p50 ms | p99 ms | errors | mean batch | model busy "
           "| offline crops/s (batch) | served / offline |")
