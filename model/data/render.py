@@ -37,6 +37,8 @@ _VS = """
 #version 330
 uniform mat4 u_mv;     // model -> camera (mm)
 uniform mat4 u_proj;   // camera -> clip
+uniform float u_vjitter;   // per-vertex albedo jitter amplitude
+uniform float u_vseed;
 in vec3 in_pos;
 in vec3 in_normal;
 in vec3 in_color;
@@ -49,7 +51,8 @@ void main() {
     vec4 p = u_mv * vec4(in_pos, 1.0);
     v_pos = p.xyz;
     v_normal = mat3(u_mv) * in_normal;   // rotation only (rigid poses)
-    v_color = in_color;
+    float h = fract(sin(float(gl_VertexID) * 12.9898 + u_vseed * 78.233) * 43758.5453);
+    v_color = in_color * (1.0 + u_vjitter * (h - 0.5));
     v_uv = in_uv;
     gl_Position = u_proj * p;
 }
@@ -179,6 +182,8 @@ class DrawItem:
     texture: str | None = None
     two_sided: bool = False
     casts_shadow: bool = True
+    vertex_jitter: float = 0.0   # relative per-vertex albedo noise (pseudo-random per vertex index)
+    jitter_seed: float = 0.0
 
 
 @dataclasses.dataclass
@@ -370,6 +375,8 @@ class Renderer:
             p["u_spec"].value = float(it.specular)
             p["u_shininess"].value = float(it.shininess)
             p["u_two_sided"].value = bool(it.two_sided)
+            p["u_vjitter"].value = float(it.vertex_jitter)
+            p["u_vseed"].value = float(it.jitter_seed)
             use_tex = it.texture is not None
             p["u_use_tex"].value = use_tex
             if use_tex:

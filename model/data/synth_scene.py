@@ -110,8 +110,8 @@ def build_scene(rng: np.random.Generator, ren: Renderer, meshes: dict[int, Mesh]
                                **_material(rng, 0.3)))
         walls[len(static) - 1] = (n_in, dist)
     ren.add_texture("scene/bg", random_texture(rng, 256))
-    t_mats = [_material(rng, 0.5) for _ in targets]
-    d_mats = [_material(rng, 0.8) for _ in distractors]
+    t_mats = [_material(rng, 0.5, 0.15) for _ in targets]
+    d_mats = [_material(rng, 0.8, 0.3) for _ in distractors]
     bounds = [(poses_w[i][:3, 3] + poses_w[i][:3, :3] @ (0.5 * (v.min(0) + v.max(0))),
                0.5 * float(np.linalg.norm(v.max(0) - v.min(0)))) for i, v in enumerate(vsets)]
     shadow_radius = max(float(np.linalg.norm(c - centre)) + r for c, r in bounds) + 20.0
@@ -155,10 +155,13 @@ def _plane(size_u: float, size_v: float, period: float, rng: np.random.Generator
 
 
 
-def _material(rng: np.random.Generator, spec_max: float) -> dict:
+def _material(rng: np.random.Generator, spec_max: float, jitter_max: float = 0.0) -> dict:
+    """Albedo gain (tint + brightness) and bias, per-vertex jitter, specular strength and exponent."""
     gain = rng.uniform(0.88, 1.12, 3) * rng.uniform(0.8, 1.2)
-    return {"gain": tuple(float(x) for x in gain), "specular": float(rng.uniform(0, spec_max)),
-            "shininess": float(2 ** rng.uniform(2, 7))}
+    bias = rng.uniform(-0.03, 0.03, 3)
+    return {"gain": tuple(float(x) for x in gain), "bias": tuple(float(x) for x in bias),
+            "specular": float(rng.uniform(0, spec_max)), "shininess": float(2 ** rng.uniform(2, 7)),
+            "vertex_jitter": float(rng.uniform(0, jitter_max)), "jitter_seed": float(rng.uniform(0, 100))}
 
 
 
