@@ -246,3 +246,20 @@ def test_empty_and_bad_config(fixture_ds):
     assert len(none) == 0
     with pytest.raises(ValueError, match="empty"):
         build_train_loader(ds, objects, 2, config=SampleConfig(min_visib_fract=1.01))
+
+
+@pytest.mark.parametrize("side", [40.0, 150.0])  # direct single warp (s/side >= 0.5) and the anti-aliased path
+def test_rolled_crop_equals_warp_then_crop(side):
+    from crt6d.model.crop import crop_image
+    from crt6d.model.data.augment import inplane_rotation, warp_homography
+    from crt6d.model.data.dataset import _crop
+
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    img = np.stack([120 + 100 * np.sin(xx / 9.0) * np.cos(yy / 7.0), 128 + 0.5 * xx, 200 - yy], -1)
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    _, Hm = inplane_rotation(K, np.radians(33.0))
+    box = np.array([95.0, 70.0, side])
+    s = 48
+    ref = crop_image(warp_homography(img, Hm), box, s).astype(int)
+    got = _crop(img, box, s, Hm).astype(int)
+    assert np.abs(got - ref)[8:-8, 8:-8].mean() < 3.0

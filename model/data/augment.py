@@ -110,9 +110,11 @@ def motion_blur(img: np.ndarray, length: int, angle_rad: float) -> np.ndarray:
 def sensor_noise(img: np.ndarray, rng: np.random.Generator, sigma: float) -> np.ndarray:
     """Additive Gaussian noise, per pixel and channel, plus a weaker per-pixel luminance component."""
     h, w = img.shape[:2]
-    n = rng.normal(0.0, sigma, size=(h, w, 3)).astype(np.float32)
-    n += rng.normal(0.0, 0.5 * sigma, size=(h, w, 1)).astype(np.float32)
-    return np.clip(img.astype(np.float32) + n, 0, 255).astype(np.uint8)
+    n = rng.standard_normal(size=(h, w, 3), dtype=np.float32)
+    n += 0.5 * rng.standard_normal(size=(h, w, 1), dtype=np.float32)
+    n *= np.float32(sigma)
+    n += img
+    return np.clip(n, 0, 255, out=n).astype(np.uint8)
 
 
 # ----------------------------------------------------------------------------------------- geometric

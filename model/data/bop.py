@@ -129,6 +129,11 @@ class BopImage:
 
     def load_rgb(self) -> np.ndarray:
         """HxWx3 uint8 in RGB order (grayscale images are replicated to 3 channels)."""
+        return np.ascontiguousarray(self.load_bgr()[:, :, ::-1])
+
+    def load_bgr(self) -> np.ndarray:
+        """HxWx3 uint8 in OpenCV's BGR order, as decoded (saves the full-image channel flip of
+        :meth:`load_rgb` when only a crop is needed)."""
         import cv2
 
         if self.rgb_path is None:
@@ -142,7 +147,7 @@ class BopImage:
             return np.repeat(img[:, :, None], 3, axis=2)
         if img.shape[2] == 4:
             img = img[:, :, :3]
-        return np.ascontiguousarray(img[:, :, ::-1])
+        return img
 
     def load_depth(self) -> np.ndarray:
         """HxW float32 depth in mm (0 = invalid)."""

@@ -4,8 +4,9 @@ Per sample (``TrainSamples.sample``), in this order:
 
 1. Load the full RGB image (and the instance's ``mask_visib`` when a step below needs it).
 2. In-plane rotation (p = ``AugmentConfig.p_inplane``): a camera roll by theta about the optical axis,
-   ``R' = Rz R``, ``t' = Rz t``; the full image (and mask) are warped by the exact homography
-   ``H = K Rz K^-1``, so K is unchanged and every label stays exact (no crop-centre approximation).
+   ``R' = Rz R``, ``t' = Rz t``; the image (and mask) are warped by the exact homography
+   ``H = K Rz K^-1`` of the full image, so K is unchanged and every label stays exact (no crop-centre
+   approximation). The warp is composed with the crop of step 4 into one perspective warp to s x s.
    The 2D box is then re-measured: ``bbox="obj"``: the bounds of the projected model points; ``"visib"``:
    the bounds of the warped mask when there is one, else the intersection of the warped box corners'
    bounds with the bounds of the projected model points (a superset of the visible box).
@@ -38,7 +39,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from crt6d.model import geometry as geo
-from crt6d.model.crop import crop_image, square_box_np
+from crt6d.model.crop import crop_affine, crop_image, square_box_np
 from crt6d.model.data import augment as aug
 from crt6d.model.data.augment import AugmentConfig
 from crt6d.model.data.bop import BopDataset, BopImage, GtInstance, VisibilityFilter
@@ -98,11 +99,29 @@ def _points_bbox(pts: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -
     return np.array([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()])
 
 
-def _mask_bbox(mask: np.ndarray) -> np.ndarray | None:
-    ys, xs = np.nonzero(mask > 127)
-    if len(xs) == 0:
+def _mask_bbox(mask: np.ndarray, H: np.ndarray | None = None) -> np.ndarray | None:
+    """(x0, y0, x1, y1) bounds of the mask's pixel centres, optionally mapped by the homography H."""
+    nz = cv2.findNonZero((mask > 127).astype(np.uint8))
+    if nz is None:
         return None
-    return np.array([xs.min(), ys.min(), xs.max(), ys.max()], dtype=np.float64)
+    pts = nz.reshape(-1, 2).astype(np.float64)  # [N,2] (x, y)
+    if H is not None:
+        q = pts @ H[:2, :2].T + H[:2, 2]
+        pts = q / (pts @ H[2, :2] + H[2, 2])[:, None]
+    return np.array([pts[:, 0].min(), pts[:, 1].min(), pts[:, 0].max(), pts[:, 1].max()])
+
+
+def _crop(img: np.ndarray, box: np.ndarray, s: int, H: np.ndarray | None) -> np.ndarray:
+    """crop_image of ``img`` warped by ``H`` (None: no warp). Unless the crop shrinks by more than 2x
+    (then crop_image's anti-aliasing path on the fully warped image), the roll and the crop are one
+    perspective warp straight to s x s: one interpolation, and no full-size intermediate image."""
+    if H is None:
+        return crop_image(img, box, s)
+    M = np.vstack([crop_affine(box, s), [0.0, 0.0, 1.0]]) @ H
+    if s / float(box[2]) < 0.5:
+        return crop_image(aug.warp_homography(img, H), box, s)
+    return cv2.warpPerspective(img, M, (s, s), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                               borderValue=0)
 
 
 def _to_xywh(b: np.ndarray) -> np.ndarray:
@@ -196,7 +215,7 @@ class TrainSamples(Dataset):
         s = cfg.input_size
         di, im, inst = self.record(i)
         oidx = self.objects.index_of(inst.obj_id)
-        img = im.load_rgb()
+        img = im.load_bgr()  # channels flipped on the crop, not the full image
         K, R, t = im.K.astype(np.float64), inst.R.astype(np.float64), inst.t.astype(np.float64)
         pts = self.objects.model_points[oidx].astype(np.float64)
 
@@ -208,18 +227,16 @@ class TrainSamples(Dataset):
             mask = inst.load_mask_visib().astype(np.uint8) * 255
 
         bbox = self._base_bbox(inst, oidx, R, t, K)  # (x0, y0, x1, y1)
+        H = None  # in-plane roll homography (old image px -> new image px)
         if rotate:
             theta = math.radians(rng.uniform(-A.inplane_max_deg, A.inplane_max_deg))
             Rz, H = aug.inplane_rotation(K, theta)
-            img = aug.warp_homography(img, H)
             R, t = Rz @ R, Rz @ t
             new = None
-            if mask is not None:
-                mask = aug.warp_homography(mask, H)
             if cfg.bbox == "obj":
                 new = _points_bbox(pts, R, t, K)
             elif mask is not None:
-                new = _mask_bbox(mask)
+                new = _mask_bbox(mask, H)
             if new is None and bbox is not None:
                 c = np.array([[bbox[0], bbox[1], 1], [bbox[2], bbox[1], 1], [bbox[0], bbox[3], 1],
                               [bbox[2], bbox[3], 1]]) @ H.T
@@ -237,9 +254,9 @@ class TrainSamples(Dataset):
                 raise ValueError(f"instance {im.key} gt {inst.gt_id} has no usable 2D box")
         box = self._zoom_box(_to_xywh(bbox), rng)
 
-        crop = crop_image(img, box, s)
+        crop = np.ascontiguousarray(_crop(img, box, s, H)[:, :, ::-1])  # RGB
         if replace_bg:
-            alpha = crop_image(mask, box, s)
+            alpha = _crop(mask, box, s, H)
             crop = aug.composite(crop, self._background(rng, s), alpha)
         if A is not None:
             crop = self._photometric(crop, rng, A)
@@ -266,11 +283,11 @@ class TrainSamples(Dataset):
         A = self.config.augment
         if rng.random() < A.p_background_image:
             _, im, _ = self.record(int(rng.integers(len(self._items))))
-            other = im.load_rgb()
+            other = im.load_bgr()
             h, w = other.shape[:2]
             side = rng.uniform(0.2, 1.0) * min(h, w)
             cx, cy = rng.uniform(side / 2, w - side / 2), rng.uniform(side / 2, h - side / 2)
-            bg = crop_image(other, (cx, cy, side), s)
+            bg = crop_image(other, (cx, cy, side), s)[:, :, ::-1]
             return bg if rng.random() < 0.5 else bg[:, ::-1].copy()
         return aug.procedural_background(rng, s)
 
