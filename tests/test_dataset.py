@@ -263,3 +263,27 @@ def test_rolled_crop_equals_warp_then_crop(side):
     ref = crop_image(warp_homography(img, Hm), box, s).astype(int)
     got = _crop(img, box, s, Hm).astype(int)
     assert np.abs(got - ref)[8:-8, 8:-8].mean() < 3.0
+
+
+def test_augment_primitives():
+    from crt6d.model.data import augment as aug
+
+    img = np.full((64, 64, 3), 128, np.uint8)
+    a = aug.sensor_noise(img, np.random.default_rng(1), 8.0).astype(float) - 128
+    b = aug.sensor_noise(img, np.random.default_rng(1), 8.0).astype(float) - 128
+    assert np.array_equal(a, b) and abs(a.std() - np.sqrt(8.0 ** 2 + 4.0 ** 2)) < 0.5 and abs(a.mean()) < 0.5
+    rgb = np.random.default_rng(0).integers(0, 256, (16, 16, 3)).astype(np.uint8)
+    assert np.array_equal(aug.color_jitter(rgb, np.random.default_rng(0), 0, 0, 0, 0), rgb)
+    # the roll homography moves a projected point where the rolled pose projects it
+    R, t = cv2.Rodrigues(np.array([0.2, -0.5, 0.9]))[0], np.array([40.0, -25.0, 500.0])
+    Rz, Hm = aug.inplane_rotation(K, 0.7)
+    p = np.array([[12.0, -7.0, 3.0]])
+    uv = _project(p, R, t, K)[0]
+    q = Hm @ np.array([uv[0], uv[1], 1.0])
+    np.testing.assert_allclose(q[:2] / q[2], _project(p, Rz @ R, Rz @ t, K)[0], atol=1e-6)
+    bg = aug.procedural_background(np.random.default_rng(4), 32)
+    assert bg.shape == (32, 32, 3) and bg.dtype == np.uint8
+    alpha = np.zeros((32, 32), np.uint8)
+    alpha[:16] = 255
+    c = aug.composite(np.full((32, 32, 3), 200, np.uint8), bg, alpha)
+    assert (c[:16] == 200).all() and np.array_equal(c[16:], bg[16:])
