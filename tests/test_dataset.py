@@ -287,3 +287,25 @@ def test_augment_primitives():
     alpha[:16] = 255
     c = aug.composite(np.full((32, 32, 3), 200, np.uint8), bg, alpha)
     assert (c[:16] == 200).all() and np.array_equal(c[16:], bg[16:])
+
+
+LMO = Path(__file__).resolve().parents[1].parent / "shared" / "lmo"
+
+
+@pytest.mark.lmo
+@pytest.mark.skipif(not (LMO / "real-dev").is_dir(), reason="../shared/lmo not present")
+def test_lmo_samples_without_masks():
+    """Real photos (no masks): rolled samples keep exact labels and the box still frames the object."""
+    ds = BopDataset(LMO / "real-dev")
+    objects = ObjectSet.from_bop_models(LMO / "models", n_keypoints=16, n_points=300, obj_ids=[1, 5, 6, 9])
+    A = replace(AugmentConfig(), p_inplane=1.0, inplane_max_deg=90.0)
+    samples = TrainSamples(ds, objects, SampleConfig(input_size=64, augment=A), seed=2)
+    assert 30 <= len(samples) <= 40  # 4 objects x 10 photos, minus those under 10% visible
+    batch = torch.utils.data.default_collate([samples[k] for k in range(0, len(samples), 5)])
+    s = 64
+    Kc = geo.crop_intrinsics(batch["K"].double(), batch["box"].double(), s)
+    kp = geo.project_points(torch.from_numpy(objects.keypoints[batch["obj_idx"].numpy()]).double(),
+                            batch["R"].double(), batch["t"].double(), Kc)
+    np.testing.assert_allclose(batch["kp2d"].double(), kp, atol=1e-3)
+    centre = kp.mean(1)  # keypoints' centroid ~ object centre: inside the crop despite the roll
+    assert ((centre > 0) & (centre < s)).all()
