@@ -165,8 +165,6 @@ def test_targets_and_models_info(tiny):
     assert infos[5].is_symmetric and infos[5].symmetries_discrete.shape == (1, 4, 4)
     np.testing.assert_allclose(infos[5].symmetries_discrete[0], np.diag([-1.0, -1, 1, 1]))
     assert infos[5].symmetries_continuous[0]["axis"] == [0.0, 0.0, 1.0]
-    c = infos[2].bbox_corners()
-    np.testing.assert_allclose(c.min(0), [-1, -2, -3]) and np.testing.assert_allclose(c.max(0), [1, 2, 3])
     # explicit file path, and a folder
     f = tiny["root"] / "models" / "models_info.json"
     assert list(read_models_info(f)) == list(read_models_info(f.parent)) == [2, 5]

@@ -25,7 +25,7 @@ from __future__ import annotations
 import json
 import os
 import re
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -194,11 +194,6 @@ class ModelInfo:
     @property
     def is_symmetric(self) -> bool:
         return len(self.symmetries_discrete) > 0 or len(self.symmetries_continuous) > 0
-
-    def bbox_corners(self) -> np.ndarray:
-        """[8,3] float64 corners of the model-frame box; index bits (x, y, z) = (i&1, i>>1&1, i>>2&1)."""
-        bits = np.array([[(i >> k) & 1 for k in range(3)] for i in range(8)], dtype=np.float64)
-        return self.bbox_min[None, :] + bits * self.bbox_size[None, :]
 
 
 # ----------------------------------------------------------------------------------------- helpers
@@ -460,9 +455,3 @@ class BopDataset:
 def _opt_int(v) -> int | None:
     return None if v is None else int(v)
 
-
-def iter_instances(datasets: Iterable[BopDataset], filt: VisibilityFilter | None = None):
-    """(dataset index, image, instance) over several datasets, in order."""
-    for di, ds in enumerate(datasets):
-        for im, inst in ds.instances(filt):
-            yield di, im, inst
