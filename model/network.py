@@ -110,8 +110,9 @@ class CRT6D(nn.Module):
             gamma = torch.cat([raw[:, 6:8], F.softplus(raw[:, 8:9]) + _GZ_MIN], dim=1)
         else:
             init_R, init_t = init_R.to(dev, torch.float32), init_t.to(dev, torch.float32)
-            gamma = G.t_to_gamma(init_t, box, K, s)
-            R_allo = G.ego_to_allo(init_R, init_t)
+            with torch.autocast(dev.type, enabled=False):
+                gamma = G.t_to_gamma(init_t, box, K, s)
+                R_allo = G.ego_to_allo(init_R, init_t)
         Rs, ts, gs, kps, Ras = [], [], [], [], []
         locs, weights = [], []
 

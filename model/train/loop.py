@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -135,7 +136,7 @@ def train(args) -> dict:
         hp = {"iters": args.iters, "batch": args.batch, "lr": args.lr, "seed": args.seed,
               "lambda_schedule": args.lambda_schedule, "alpha": args.alpha, "data": args.data,
               "data_weights": args.data_weights, "amp": args.amp, "preset": args.preset,
-              "min_visib": args.min_visib}
+              "min_visib": args.min_visib, "augment": not args.no_augment}
     iters, batch, seed = hp["iters"], hp["batch"], hp["seed"]
     if args.iters and state is not None and args.iters != iters:
         hp["iters"] = iters = args.iters  # allow extending a run (the schedule stretches)
@@ -165,7 +166,10 @@ def train(args) -> dict:
                                                         find_unused_parameters=True)
 
     datasets = [BopDataset(d) for d in hp["data"]]
-    samples = TrainSamples(datasets, objects, SampleConfig(input_size=config.input_size, min_visib_fract=hp["min_visib"]), seed=seed)
+    sample_cfg = SampleConfig(input_size=config.input_size, min_visib_fract=hp["min_visib"])
+    if not hp.get("augment", True):
+        sample_cfg = dataclasses.replace(sample_cfg, augment=None, zoom=None)
+    samples = TrainSamples(datasets, objects, sample_cfg, seed=seed)
     weights = None
     if hp.get("data_weights"):
         d = samples.dataset_index()
@@ -213,7 +217,9 @@ def train(args) -> dict:
     it = iter(loader)
     t_log, n_log = time.perf_counter(), 0
     last = {}
-    while step < iters:
+    t_start = time.monotonic()
+    stop_at = min(iters, args.stop_after) if args.stop_after else iters
+    while step < stop_at:
         b = next(it)
         imgs = b["image"].to(device, non_blocking=True).contiguous(memory_format=torch.channels_last)
         idx, box, K = b["obj_idx"].to(device), b["box"].to(device), b["K"].to(device)
@@ -232,14 +238,15 @@ def train(args) -> dict:
         sched.step()
         step += 1
         n_log += imgs.shape[0]
-        if not math.isfinite(float(loss)):
-            raise FloatingPointError(f"loss became {float(loss)} at step {step}")
+        loss_value = loss.item()
+        if not math.isfinite(loss_value):
+            raise FloatingPointError(f"loss became {loss_value} at step {step}")
         if step % args.log_every == 0 or step == iters:
             with torch.no_grad():
                 re = G.rotation_angle_deg(outp.R.detach().float(), R_gt[:, None].float()).mean(0)
                 te = (outp.t.detach().float() - t_gt[:, None].float()).norm(dim=-1).mean(0)
             dt = time.perf_counter() - t_log
-            row = {"step": step, "lr": sched.get_last_lr()[0], "lambda": lam, "loss": float(loss),
+            row = {"step": step, "lr": sched.get_last_lr()[0], "lambda": lam, "loss": loss_value,
                    "crops_per_s": n_log * world / max(dt, 1e-9)}
             row.update({f"L{i}": float(parts["L"][i]) for i in range(n_t)})
             row.update({f"re{i}_deg": float(re[i]) for i in range(n_t)})
@@ -254,8 +261,13 @@ def train(args) -> dict:
                                         + "° | te " + "/".join(f"{float(x):.0f}" for x in te) + f" mm | {row['crops_per_s']:.0f} crops/s")
         if bar is not None:
             bar.update(1)
-        if step % args.ckpt_every == 0 or step == iters:
+        out_of_time = args.time_limit and (time.monotonic() - t_start) > 60 * args.time_limit
+        if step % args.ckpt_every == 0 or step == stop_at or out_of_time:
             save()
+        if out_of_time:
+            if rank == 0:
+                print(f"crt6d train: time limit reached at step {step}; continue with --resume", file=sys.stderr)
+            break
     if bar is not None:
         bar.close()
     if world > 1:
@@ -285,7 +297,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--clip", type=float, default=10.0, help="gradient-norm clip (0 = off)")
     ap.add_argument("--ckpt-every", type=int, default=500)
     ap.add_argument("--log-every", type=int, default=10)
-    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
+    ap.add_argument("--stop-after", type=int, default=0, help="checkpoint and exit at this step (train in bursts)")
+    ap.add_argument("--time-limit", type=float, default=0, help="checkpoint and exit after this many minutes")
+    ap.add_argument("--no-augment", action="store_true", help="no augmentation at all: no photometric/in-plane/background changes, no zoom-in jitter")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     last = train(args)

@@ -1,0 +1,75 @@
+"""Training: the loss falls on a tiny procedural dataset; resume reproduces uninterrupted training."""
+
+import csv
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from crt6d.model.train.loop import main as train_main
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    from crt6d.model.data.synth import main as synth_main
+
+    out = tmp_path_factory.mktemp("synth")
+    rc = synth_main(["--models", "procedural", "--out", str(out), "--scenes", "1", "--images-per-scene", "3",
+                     "--seed", "5", "--width", "160", "--height", "120", "--workers", "1", "--no-progress"])
+    assert rc == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def one_image(tmp_path_factory):
+    from crt6d.model.data.synth import main as synth_main
+
+    out = tmp_path_factory.mktemp("synth1")
+    assert synth_main(["--models", "procedural", "--out", str(out), "--scenes", "1", "--images-per-scene", "1",
+                       "--seed", "2", "--width", "160", "--height", "120", "--workers", "1", "--no-progress"]) == 0
+    return out
+
+
+def _args(data, out, *extra):
+    return ["--data", str(data), "--models", "procedural", "--preset", "tiny", "--out", str(out), "--workers", "0",
+            "--amp", "off", "--quiet", "--seed", "1", "--threads", "1", *extra]
+
+
+def _log(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.mark.slow
+def test_loss_falls(one_image, tmp_path):
+    """Every batch is the whole (un-augmented) image's set of instances, so the loss must fall fast."""
+    from crt6d.model.data.bop import BopDataset
+    from crt6d.model.data.dataset import SampleConfig, TrainSamples
+    from crt6d.model.objects import procedural_object_set
+
+    n = len(TrainSamples(BopDataset(one_image), procedural_object_set(n_keypoints=8), SampleConfig(input_size=64)))
+    assert n >= 2
+    rc = train_main(_args(one_image, tmp_path / "run", "--iters", "40", "--batch", str(n), "--lr", "1e-2",
+                          "--no-augment", "--lambda-schedule", "constant", "--log-every", "1", "--ckpt-every", "40"))
+    assert rc == 0
+    rows = _log(tmp_path / "run" / "log.csv")
+    assert len(rows) == 40
+    first = sum(float(rows[0][f"L{i}"]) for i in range(4))
+    last = sum(float(r[f"L{i}"]) for r in rows[-3:] for i in range(4)) / 3
+    assert last < 0.6 * first, (first, last)  # measured: about 0.45
+    assert (tmp_path / "run" / "model.safetensors").exists()
+
+
+@pytest.mark.slow
+def test_resume_reproduces_uninterrupted(tiny_data, tmp_path):
+    common = ["--iters", "8", "--batch", "4", "--lr", "1e-3", "--log-every", "2", "--ckpt-every", "100"]
+    assert train_main(_args(tiny_data, tmp_path / "a", *common)) == 0
+    assert train_main(_args(tiny_data, tmp_path / "b", *common, "--stop-after", "3")) == 0
+    assert train_main(_args(tiny_data, tmp_path / "b", *common, "--resume")) == 0
+    a = load_file(str(tmp_path / "a" / "model.safetensors"))
+    b = load_file(str(tmp_path / "b" / "model.safetensors"))
+    assert a.keys() == b.keys()
+    diff = max((a[k].float() - b[k].float()).abs().max().item() for k in a)
+    assert diff == 0.0, diff
+    la, lb = _log(tmp_path / "a" / "log.csv"), _log(tmp_path / "b" / "log.csv")
+    assert [r["loss"] for r in la] == [r["loss"] for r in lb]
