@@ -204,7 +204,9 @@ def test_determinism_and_loader(fixture_ds):
     cfg = SampleConfig(input_size=32, augment=replace(AugmentConfig(), p_background=0.5))
 
     def epochs(workers, seed):
-        loader = build_train_loader([ds, ds], objects, batch_size=2, workers=workers, seed=seed, config=cfg)
+        # spawn: earlier tests in this process leave gRPC/EGL threads behind, and fork() after them can crash
+        loader = build_train_loader([ds, ds], objects, batch_size=2, workers=workers, seed=seed, config=cfg,
+                                    multiprocessing_context="spawn" if workers else None)
         return [[torch.cat([b["image"].flatten(), b["t"].flatten(), b["meta"].flatten().double()]) for b in loader]
                 for _ in range(2)]
 

@@ -60,7 +60,8 @@ def test_matches_naive_including_outside_points():
               torch.randn(B, 16, 2, 3, dtype=torch.float64)]
     out, loc, w = m(query, ref, values)
     assert ((loc < 0) | (loc > 1)).any(), "test must include samples outside the maps"
-    ref_out = naive(m, query, ref, values)
+    with torch.no_grad():
+        ref_out = naive(m, query, ref, values)
     torch.testing.assert_close(out, ref_out, atol=1e-9, rtol=1e-9)
     assert torch.allclose(w.sum((-1, -2)), torch.ones(B, Q, 2, dtype=torch.float64))
 
