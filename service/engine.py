@@ -156,7 +156,6 @@ class Engine:
         self.channels_last = channels_last
         self.input_size = int(model.input_size)
         self._id_to_index = {int(o): i for i, o in enumerate(objects.obj_ids)}
-        self.refine_autocast = autocast_dtype is not None  # set False by warmup() if the model cannot
         self.n_refiners = self._count_refiners()
         self.info = ModelInfo(
             name="crt6d",
@@ -209,8 +208,8 @@ class Engine:
         return crops, boxes
 
     # -------------------------------------------------------------------------------------------- model
-    def _autocast(self, refine: bool = False):
-        if self.autocast_dtype is None or (refine and not self.refine_autocast):
+    def _autocast(self):
+        if self.autocast_dtype is None:
             return torch.autocast(self.device.type, enabled=False)
         return torch.autocast(self.device.type, dtype=self.autocast_dtype)
 
@@ -234,9 +233,6 @@ class Engine:
         with torch.inference_mode():
             with self._autocast():
                 feats = self.model.encode(self._images(crops))
-            if refine and not self.refine_autocast:
-                feats = _to_float(feats)
-            with self._autocast(refine):
                 return self.model.decode(
                     feats, torch.zeros(batch, dtype=torch.long, device=dev), box, K,
                     init_R=init_R, init_t=init_t, n_iter=n_iter,
@@ -246,14 +242,7 @@ class Engine:
         """Run the model once per batch size, coarse and refine-only (first-call allocations, autotuning)."""
         for b in batch_sizes:
             self._forward_dummy(b, n_iter=self.n_refiners)
-            try:
-                self._forward_dummy(b, n_iter=self.n_refiners, refine=True)
-            except RuntimeError as exc:  # model's refine-only path mixes dtypes under autocast
-                if not self.refine_autocast:
-                    raise
-                log.warning("refine-only decode fails under autocast (%s); running it in fp32", exc)
-                self.refine_autocast = False
-                self._forward_dummy(b, n_iter=self.n_refiners, refine=True)
+            self._forward_dummy(b, n_iter=self.n_refiners, refine=True)
         self._sync()
 
     def run_batch(self, jobs: list[CropJob]) -> tuple[list[CropResult], BatchTiming]:
@@ -286,18 +275,7 @@ class Engine:
                     init_t = torch.from_numpy(np.stack([jobs[i].init_t for i in idx]).astype(np.float32)).to(dev)
                 n_iter = max(jobs[i].n_iter for i in idx)
                 args = (take(feats), take(obj_idx), take(box), take(K))
-                if mode and not self.refine_autocast and self.autocast_dtype is not None:
-                    args = (_to_float(args[0]), *args[1:])
-                try:
-                    with self._autocast(refine=mode):
-                        out = self.model.decode(*args, init_R=init_R, init_t=init_t, n_iter=n_iter)
-                except RuntimeError as exc:
-                    if not (mode and self.refine_autocast):
-                        raise
-                    # the model's refine-only path mixes dtypes under autocast: run that path in fp32
-                    log.warning("refine-only decode fails under autocast (%s); running it in fp32 from now on", exc)
-                    self.refine_autocast = False
-                    args = (_to_float(args[0]), *args[1:])
+                with self._autocast():
                     out = self.model.decode(*args, init_R=init_R, init_t=init_t, n_iter=n_iter)
                 R = out.R.float().cpu().numpy().astype(np.float64)
                 t = out.t.float().cpu().numpy().astype(np.float64)
@@ -318,10 +296,6 @@ class Engine:
             for i in range(B)
         ]
         return results, BatchTiming(backbone_s=t1 - t0, refiners_s=t2 - t1, total_s=now - t0)
-
-
-def _to_float(tree):
-    return pytree.tree_map(lambda x: x.float() if isinstance(x, torch.Tensor) and x.is_floating_point() else x, tree)
 
 
 def _index_batch(tree, sel: torch.Tensor, batch: int):
