@@ -30,17 +30,11 @@ def bench(preset: str = "cpu", batches=(1, 8, 32), device: str = "cpu", precisio
     import torch
 
     from crt6d.model.config import get_preset
-    from crt6d.model.info import model_stats  # noqa: F401  (same stand-in object set)
     from crt6d.model.network import build_model
-    from crt6d.model.objects import ObjectSet
-    from crt6d.model.data.mesh import Mesh
-    import numpy as np
+    from crt6d.model.objects import cube_object_set
 
     config = get_preset(preset)
-    v = np.array([[x, y, z] for x in (-50, 50) for y in (-50, 50) for z in (-50, 50)], np.float32)
-    f = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
-    objects = ObjectSet.from_meshes({1: Mesh(v, f)}, {}, n_keypoints=config.n_keypoints, n_points=100)
+    objects = cube_object_set(config.n_keypoints)
     dev = torch.device(device)
     model = build_model(config, objects).eval().to(dev).to(memory_format=torch.channels_last)
     if precisions is None:

@@ -13,16 +13,10 @@ def model_stats(config, objects=None) -> dict:
     from torch.utils.flop_counter import FlopCounterMode
 
     from crt6d.model.network import build_model
-    from crt6d.model.objects import ObjectSet
+    from crt6d.model.objects import cube_object_set
 
-    if objects is None:  # a stand-in object set of one cube: FLOPs do not depend on the object
-        from crt6d.model.data.mesh import Mesh
-        import numpy as np
-
-        v = np.array([[x, y, z] for x in (-50, 50) for y in (-50, 50) for z in (-50, 50)], np.float32)
-        f = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-                      [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
-        objects = ObjectSet.from_meshes({1: Mesh(v, f)}, {}, n_keypoints=config.n_keypoints, n_points=100)
+    if objects is None:  # FLOPs do not depend on the object
+        objects = cube_object_set(config.n_keypoints)
     model = build_model(config, objects).eval()
     s = config.input_size
     imgs = torch.rand(1, 3, s, s)

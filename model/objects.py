@@ -211,3 +211,13 @@ def procedural_object_set(n_keypoints: int = 64, n_points: int = 1000, **kw) -> 
 
     meshes, infos = procedural_objects()
     return ObjectSet.from_meshes(meshes, infos, n_keypoints, n_points, **kw)
+
+
+def cube_object_set(n_keypoints: int = 64, side: float = 100.0) -> ObjectSet:
+    """One cube of ``side`` mm: a stand-in for measuring the network (FLOPs and speed do not depend on
+    the object)."""
+    h = side / 2
+    v = np.array([[x, y, z] for x in (-h, h) for y in (-h, h) for z in (-h, h)], np.float32)
+    f = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    return ObjectSet.from_meshes({1: Mesh(v, f)}, {}, n_keypoints=n_keypoints, n_points=100)
