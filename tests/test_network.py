@@ -116,3 +116,18 @@ def test_fps_keypoints_on_surface_and_spread():
     objs = ObjectSet.from_meshes({3: mesh}, {}, n_keypoints=k)
     kp = objs.keypoints[0]
     assert ((np.abs(np.abs(kp) - half) < 1e-3).any(1)).all()
+
+
+def test_backbone_loads_imagenet_weights_from_disk(tmp_path, objects):
+    """torchvision weights found on disk are loaded (nothing is downloaded); a missing file is an error."""
+    import torchvision
+
+    ref = torchvision.models.resnet18(weights=None)
+    torch.nn.init.constant_(ref.conv1.weight, 0.125)
+    path = tmp_path / "resnet18.pth"
+    torch.save(ref.state_dict(), path)
+    m = build_model(get_preset("tiny", pretrained_backbone=str(path)), objects)
+    assert torch.equal(m.backbone.stem[0].weight, ref.conv1.weight)
+    assert torch.equal(m.backbone.layers[3][1].conv2.weight, ref.layer4[1].conv2.weight)
+    with pytest.raises(FileNotFoundError):
+        build_model(get_preset("tiny", pretrained_backbone=str(tmp_path / "missing.pth")), objects)
