@@ -73,3 +73,15 @@ def test_resume_reproduces_uninterrupted(tiny_data, tmp_path):
     assert diff == 0.0, diff
     la, lb = _log(tmp_path / "a" / "log.csv"), _log(tmp_path / "b" / "log.csv")
     assert [r["loss"] for r in la] == [r["loss"] for r in lb]
+
+
+@pytest.mark.slow
+def test_init_from_checkpoint(tiny_data, tmp_path):
+    common = ["--iters", "2", "--batch", "4", "--log-every", "1", "--ckpt-every", "100"]
+    assert train_main(_args(tiny_data, tmp_path / "a", *common)) == 0
+    a = tmp_path / "a" / "model.safetensors"
+    assert train_main(_args(tiny_data, tmp_path / "b", "--init", str(a), "--lr", "0", *common)) == 0
+    wa, wb = load_file(str(a)), load_file(str(tmp_path / "b" / "model.safetensors"))
+    # lr 0: the weights are the initial checkpoint's (BatchNorm running stats still move)
+    same = [k for k in wa if "running" not in k and "num_batches" not in k]
+    assert all(torch.equal(wa[k], wb[k]) for k in same)

@@ -129,11 +129,17 @@ def train(args) -> dict:
         obj_meta = json.loads(state["objects_meta"])
         objects = ObjectSet.from_dict(obj_meta, {k: v.numpy() for k, v in state["objects_arrays"].items()})
         hp = json.loads(state["hparams"])
+    elif args.init:
+        from crt6d.model.checkpoint import load_checkpoint
+
+        init = load_checkpoint(args.init)
+        config, objects = init.config, init.objects
     else:
         overrides = json.loads(args.override) if args.override else {}
         config = get_preset(args.preset, **overrides)
         objects = build_objects(args.models or _find_models(args.data), config.n_keypoints)
-        hp = {"iters": args.iters, "batch": args.batch, "lr": args.lr, "seed": args.seed,
+    if state is None:
+        hp = {"iters": args.iters, "init": args.init, "batch": args.batch, "lr": args.lr, "seed": args.seed,
               "lambda_schedule": args.lambda_schedule, "alpha": args.alpha, "data": args.data,
               "data_weights": args.data_weights, "amp": args.amp, "preset": args.preset,
               "min_visib": args.min_visib, "augment": not args.no_augment}
@@ -142,7 +148,10 @@ def train(args) -> dict:
         hp["iters"] = iters = args.iters  # allow extending a run (the schedule stretches)
 
     torch.manual_seed(seed)
-    model = build_model(config, objects).to(device).to(memory_format=torch.channels_last)
+    model = build_model(config, objects)
+    if state is None and args.init:
+        model.load_state_dict(init.model.state_dict())  # fine-tune: weights only, fresh optimiser
+    model = model.to(device).to(memory_format=torch.channels_last)
     loss_fn = PoseLoss(objects, alpha=hp["alpha"]).to(device)
     opt = Ranger(model.parameters(), lr=hp["lr"])
     anneal_from = int(0.85 * iters)
@@ -281,6 +290,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data-weights", type=float, nargs="+", default=None, help="share of each --data in the batches")
     ap.add_argument("--models", default=None, help="BOP models folder or 'procedural' (default: next to --data)")
     ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--init", default=None, help="start from this checkpoint's weights, config and objects "
+                                                 "(e.g. the bundled model); fresh optimiser and schedule")
     ap.add_argument("--override", default=None, help="JSON of ModelConfig field overrides")
     ap.add_argument("--out", required=True, help="run folder")
     ap.add_argument("--iters", type=int, default=20000)
