@@ -171,7 +171,7 @@ def main(argv: Sequence[str] | None = None, stdout: TextIO | None = None) -> int
         print(format_table(resp, objects), file=stdout)
     if args.out:
         write_overlay(args.out, image_bytes, resp, request.camera, objects, trace=args.trace)
-        print(f"overlay written to {args.out}", file=stdout)
+        print(f"overlay written to {args.out}", file=sys.stderr if args.json else stdout)  # keep --json parseable
     return 0
 
 

@@ -1,7 +1,9 @@
 """Write the bundled sample request of ``crt6d predict --sample`` from one ``crt6d synth`` image.
 
-    crt6d synth --models procedural --out /tmp/s --scenes 1 --images-per-scene 1 --seed 7
-    python scripts/make_sample_request.py /tmp/s
+    crt6d synth --models ../shared/lmo/models --out /tmp/lmo_test --scenes 10 --images-per-scene 5 --seed 1001 --rgb-format jpg
+    python scripts/make_sample_request.py /tmp/lmo_test --scene 000001 --image 0 --window 640 480
+
+(the bundled sample: the 8 LM-O objects of the default model, from the held-out synthetic test split)
 
 writes client/samples/sample.png and client/samples/sample_request.json (its camera and the ground-truth
 visible boxes as detections; no "image" key, so the client reads sample.png). To stay small (< 300 KB; the
@@ -40,7 +42,10 @@ def main(argv: list[str] | None = None) -> int:
     import cv2
     import numpy as np
 
-    image = cv2.imread(str(scene / "rgb" / f"{args.image:06d}.png"), cv2.IMREAD_UNCHANGED)
+    rgb = sorted((scene / "rgb").glob(f"{args.image:06d}.*"))
+    if not rgb:
+        p.error(f"no rgb/{args.image:06d}.* in {scene}")
+    image = cv2.imread(str(rgb[0]), cv2.IMREAD_UNCHANGED)
     H, W = image.shape[:2]
     ww, wh = min(args.window[0], W), min(args.window[1], H)
     boxes = np.array([d["bbox"] for d in detections]).reshape(-1, 4)
@@ -55,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
         d["bbox"][0] -= x0
         d["bbox"][1] -= y0
     request = {
-        "request_id": f"sample-synth-procedural-{args.scene}-{args.image:06d}",
+        "request_id": f"sample-{args.dataset.name}-{args.scene}-{args.image:06d}",
         "camera": {"K": K},
         "detections": detections,
         "options": {"trace": False},

@@ -202,14 +202,31 @@ def test_predict_cli_both_transports(live, tmp_path):
     assert len(json.loads(out.getvalue())["poses"]) == 2
 
 
-def test_predict_sample(live, tmp_path):
+@pytest.fixture(scope="module")
+def bundled_live():
+    from crt6d.model.checkpoint import default_checkpoint_path
+
+    with LiveServer(default_checkpoint_path()) as server:
+        yield server
+
+
+def test_predict_sample(bundled_live, tmp_path):
+    """`crt6d predict --sample` against the bundled default model, over REST and over gRPC."""
     from crt6d.client import predict
 
-    if not (predict.SAMPLES / "sample_request.json").exists():
-        pytest.skip("bundled sample (client/samples/) not present")
-    out = io.StringIO()
-    rc = predict.main(["--server", live.http_url, "--sample", "--out", str(tmp_path / "s.png")], stdout=out)
-    assert rc == 0 and (tmp_path / "s.png").exists(), out.getvalue()
+    outs = []
+    for url in (bundled_live.http_url, f"grpc://{bundled_live.grpc_target}"):
+        out = io.StringIO()
+        png = tmp_path / f"s{len(outs)}.png"
+        rc = predict.main(["--server", url, "--sample", "--out", str(png), "--json"], stdout=out)
+        assert rc == 0 and png.exists(), out.getvalue()
+        outs.append(json.loads(out.getvalue()))
+    ids = [d["obj_id"] for d in json.loads((predict.SAMPLES / "sample_request.json").read_text())["detections"]]
+    for o in outs:
+        assert [p["obj_id"] for p in o["poses"]] == ids
+    ta = np.array([p["t"] for p in outs[0]["poses"]])
+    tb = np.array([p["t"] for p in outs[1]["poses"]])
+    assert np.allclose(ta, tb, rtol=2e-2)
 
 
 def test_stream_cli(live, tmp_path):

@@ -541,13 +541,17 @@ def test_sigterm_drains_real_server(checkpoint):
     assert rc == 0 and elapsed < 10
 
 
-def test_bundled_sample_request_is_served(http):
+def test_bundled_sample_request_is_served():
+    """The bundled sample (8 LM-O objects) against the bundled default model, as `crt6d predict --sample` sends it."""
+    from crt6d.model.checkpoint import default_checkpoint_path
+
     samples = Path(__file__).resolve().parents[1] / "client" / "samples"
-    if not (samples / "sample_request.json").exists():
-        pytest.skip("no bundled sample")
     png = (samples / "sample.png").read_bytes()
     assert len(png) < 300_000
     req = json.loads((samples / "sample_request.json").read_text())
-    r = http.post("/v1/estimate", json={**req, "image": base64.b64encode(png).decode()})
-    assert r.status_code == 200, r.text
+    with ServerThread(_config(max_image_pixels=640 * 480), load_engine(default_checkpoint_path(), device="cpu")) as s:
+        with httpx.Client(base_url=s.url, timeout=60) as http:
+            r = http.post("/v1/estimate", json={**req, "image": base64.b64encode(png).decode()})
+            assert r.status_code == 200, r.text
+            assert r.json()["model"]["random_weights"] is False
     assert [p["obj_id"] for p in r.json()["poses"]] == [d["obj_id"] for d in req["detections"]]

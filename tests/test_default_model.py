@@ -1,0 +1,50 @@
+"""The bundled default model: it loads without meshes, is small and safe, and is accurate on fresh renders."""
+
+import json
+
+import pytest
+
+from crt6d.model.checkpoint import default_checkpoint_path, load_checkpoint, read_metadata
+
+LMO_IDS = [1, 5, 6, 8, 9, 10, 11, 12]
+# Floors on 6 fresh LM-O renders (seed 424242, GT boxes), final iteration, from measurements (README,
+# "Training and evaluation"). Measured for the bundled model of 2026-12-12: AUC of ADD(-S) 23.8%, ADD(-S)@0.1d
+# 0.0%; a random-weight model on the same renders: AUC 10.8%, ADD(-S)@0.1d 3.1%. So ADD(-S)@0.1d does not yet
+# tell the two apart on this set and the AUC is the floor that can fail; raise both when the model improves.
+AUC_FLOOR = 18.0
+ADD_S_FLOOR = 0.0
+
+
+@pytest.fixture(scope="module")
+def bundled():
+    path = default_checkpoint_path()
+    assert path.exists(), f"{path} missing: the bundled default model is part of the repository"
+    return path
+
+
+def test_bundled_checkpoint_loads(bundled):
+    assert bundled.stat().st_size <= 50 * 1024 * 1024
+    meta = read_metadata(bundled)
+    assert json.loads(meta["extra"]).get("random_weights") is not True
+    loaded = load_checkpoint(bundled)
+    assert loaded.objects.obj_ids == LMO_IDS
+    assert loaded.objects.names[3] == "driller"
+    assert [len(s) > 1 for s in loaded.objects.symmetries] == [False] * 5 + [True, True, False]
+
+
+@pytest.mark.slow
+def test_bundled_model_accuracy_on_fresh_renders(bundled, lmo_dir, tmp_path):
+    from crt6d.model.data.synth import main as synth_main
+    from crt6d.model.eval.run import main as eval_main
+
+    data = tmp_path / "renders"
+    assert synth_main(["--models", str(lmo_dir / "models"), "--out", str(data), "--scenes", "2",
+                       "--images-per-scene", "3", "--seed", "424242", "--workers", "1", "--no-progress"]) == 0
+    summary = tmp_path / "summary.json"
+    assert eval_main(["--checkpoint", str(bundled), "--data", str(data), "--no-vsd", "--no-progress",
+                      "--out", str(tmp_path / "crt6d_lmosynth-test.csv"), "--summary", str(summary)]) == 0
+    it = json.loads(summary.read_text())["iterations"]
+    final = it[str(max(int(k) for k in it))]["overall"]
+    assert final["n"] >= 20
+    assert final["auc_add_s_10cm"] >= AUC_FLOOR, final
+    assert final["add_s_0.1d"] >= ADD_S_FLOOR, final
