@@ -168,6 +168,21 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return vn.astype(np.float32)
 
 
+
+def _preload_triton() -> None:
+    """Import triton (when installed) before the first EGL context: loading triton's CUDA libraries
+    *after* Mesa's EGL is initialised segfaults the process (seen with torch 2.15 CUDA wheels), which
+    would hit any later ``import torchvision`` / torch._dynamo in the same process."""
+    import importlib.util
+    import sys
+
+    if "triton" in sys.modules or importlib.util.find_spec("triton") is None:
+        return
+    try:
+        import triton  # noqa: F401
+    except Exception:  # pragma: no cover - a broken triton is not our concern here
+        pass
+
 @dataclasses.dataclass
 class DrawItem:
     """One object to draw: mesh key, model->camera pose [4,4] (mm), instance id (0 = not labelled)."""
@@ -233,6 +248,7 @@ class Renderer:
             raise ValueError(f"ssaa must be an odd integer >= 1, got {ssaa}")
         self.width, self.height, self.ssaa = int(width), int(height), int(ssaa)
         self.near, self.far = float(near), float(far)
+        _preload_triton()
         self.ctx = moderngl.create_standalone_context(backend=backend)
         ctx = self.ctx
         self.prog = ctx.program(vertex_shader=_VS, fragment_shader=_FS)
