@@ -20,7 +20,7 @@ from typing import Iterable, Mapping, Sequence
 import cv2
 import numpy as np
 
-from .types import Camera, EstimateResponse, ObjectInfo, PoseResult
+from .types import Camera, EstimateResponse, ObjectInfo, PoseResult, box_corners
 
 __all__ = [
     "BOX_EDGES",
@@ -52,12 +52,6 @@ _PALETTE = (
 def color_for(obj_id: int) -> tuple[int, int, int]:
     """A stable BGR colour per object id."""
     return _PALETTE[int(obj_id) % len(_PALETTE)]
-
-
-def box_corners(bbox_min: Sequence[float], bbox_size: Sequence[float]) -> np.ndarray:
-    """(8, 3) model-frame corners of the box ``[bbox_min, bbox_min + bbox_size]`` (mm)."""
-    bits = np.array([[(i >> 2) & 1, (i >> 1) & 1, i & 1] for i in range(8)], dtype=np.float64)
-    return np.asarray(bbox_min, dtype=np.float64) + bits * np.asarray(bbox_size, dtype=np.float64)
 
 
 def project(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -52,6 +52,13 @@ def _set(obj: Any, name: str, value: Any) -> None:
     object.__setattr__(obj, name, value)
 
 
+
+def box_corners(bbox_min: Sequence[float], bbox_size: Sequence[float]) -> np.ndarray:
+    """(8, 3) model-frame corners of the box ``[bbox_min, bbox_min + bbox_size]`` (mm); corner i has
+    bits (x, y, z) = (i >> 2 & 1, i >> 1 & 1, i & 1) of min/max. The one corner order of the project."""
+    bits = np.array([[(i >> 2) & 1, (i >> 1) & 1, i & 1] for i in range(8)], dtype=np.float64)
+    return np.asarray(bbox_min, dtype=np.float64) + bits * np.asarray(bbox_size, dtype=np.float64)
+
 @dataclass(frozen=True, eq=False)
 class Camera:
     """Pinhole intrinsics as a (3, 3) matrix ``K`` (skew allowed, last row 0 0 1)."""
@@ -309,10 +316,8 @@ class ObjectInfo:
         _set(self, "bbox_size", _frozen_array(self.bbox_size, (3,), "ObjectInfo.bbox_size"))
 
     def box_corners(self) -> np.ndarray:
-        """The 8 corners of the model-frame bounding box, (8, 3) mm; corner i has bits (x, y, z)
-        = (i >> 2 & 1, i >> 1 & 1, i & 1) of min/max."""
-        bits = np.array([[(i >> 2) & 1, (i >> 1) & 1, i & 1] for i in range(8)], dtype=np.float64)
-        return self.bbox_min + bits * self.bbox_size
+        """The 8 corners of the model-frame bounding box, (8, 3) mm (see :func:`box_corners`)."""
+        return box_corners(self.bbox_min, self.bbox_size)
 
 
 @dataclass(frozen=True, eq=False)

@@ -104,12 +104,6 @@ class ObjectSet:
     def is_symmetric(self, index: int) -> bool:
         return len(self.symmetries[index]) > 1
 
-    def bbox_corners(self, index: int) -> np.ndarray:
-        """[8,3] corners of the object's 3D bounding box (mm)."""
-        lo, size = self.bbox_min[index], self.bbox_size[index]
-        c = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=np.float32)
-        return lo + c * size
-
     # construction -------------------------------------------------------------------------------
     @classmethod
     def from_meshes(cls, meshes: dict[int, Mesh], infos: dict[int, dict], n_keypoints: int = 64,
