@@ -61,8 +61,10 @@ def test_loss_falls(one_image, tmp_path):
 
 
 @pytest.mark.slow
-def test_resume_reproduces_uninterrupted(tiny_data, tmp_path):
-    common = ["--iters", "8", "--batch", "4", "--lr", "1e-3", "--log-every", "2", "--ckpt-every", "100"]
+@pytest.mark.parametrize("optim", ["ranger", "adamw"])
+def test_resume_reproduces_uninterrupted(tiny_data, tmp_path, optim):
+    common = ["--iters", "8", "--batch", "4", "--lr", "1e-3", "--log-every", "2", "--ckpt-every", "100",
+              "--optim", optim]
     assert train_main(_args(tiny_data, tmp_path / "a", *common)) == 0
     assert train_main(_args(tiny_data, tmp_path / "b", *common, "--stop-after", "3")) == 0
     assert train_main(_args(tiny_data, tmp_path / "b", *common, "--resume")) == 0

@@ -142,7 +142,7 @@ def train(args) -> dict:
         hp = {"iters": args.iters, "init": args.init, "batch": args.batch, "lr": args.lr, "seed": args.seed,
               "lambda_schedule": args.lambda_schedule, "alpha": args.alpha, "data": args.data,
               "data_weights": args.data_weights, "amp": args.amp, "preset": args.preset,
-              "min_visib": args.min_visib, "augment": not args.no_augment}
+              "min_visib": args.min_visib, "augment": not args.no_augment, "optim": args.optim}
     iters, batch, seed = hp["iters"], hp["batch"], hp["seed"]
     if args.iters and state is not None and args.iters != iters:
         hp["iters"] = iters = args.iters  # allow extending a run (the schedule stretches)
@@ -153,7 +153,10 @@ def train(args) -> dict:
         model.load_state_dict(init.model.state_dict())  # fine-tune: weights only, fresh optimiser
     model = model.to(device).to(memory_format=torch.channels_last)
     loss_fn = PoseLoss(objects, alpha=hp["alpha"]).to(device)
-    opt = Ranger(model.parameters(), lr=hp["lr"])
+    if hp.get("optim", "ranger") == "adamw":
+        opt = torch.optim.AdamW(model.parameters(), lr=hp["lr"], weight_decay=0.0)
+    else:
+        opt = Ranger(model.parameters(), lr=hp["lr"])
     anneal_from = int(0.85 * iters)
 
     def lr_factor(step: int) -> float:
@@ -297,6 +300,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--iters", type=int, default=20000)
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--lr", type=float, default=1e-4)
+    ap.add_argument("--optim", default="ranger", choices=["ranger", "adamw"],
+                    help="ranger (the paper's RAdam + Lookahead) or adamw (no weight decay; learns much faster "
+                         "from scratch on a CPU budget, see README)")
     ap.add_argument("--alpha", type=float, default=3.0)
     ap.add_argument("--lambda-schedule", default="paper", choices=["paper", "coarse_first", "constant"])
     ap.add_argument("--min-visib", type=float, default=0.1)
