@@ -61,10 +61,10 @@ def test_loss_falls(one_image, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("optim", ["ranger", "adamw"])
-def test_resume_reproduces_uninterrupted(tiny_data, tmp_path, optim):
+@pytest.mark.parametrize("optim,aux", [("ranger", "0"), ("adamw", "1")])
+def test_resume_reproduces_uninterrupted(tiny_data, tmp_path, optim, aux):
     common = ["--iters", "8", "--batch", "4", "--lr", "1e-3", "--log-every", "2", "--ckpt-every", "100",
-              "--optim", optim]
+              "--optim", optim, "--aux", aux]
     assert train_main(_args(tiny_data, tmp_path / "a", *common)) == 0
     assert train_main(_args(tiny_data, tmp_path / "b", *common, "--stop-after", "3")) == 0
     assert train_main(_args(tiny_data, tmp_path / "b", *common, "--resume")) == 0
@@ -75,6 +75,9 @@ def test_resume_reproduces_uninterrupted(tiny_data, tmp_path, optim):
     assert diff == 0.0, diff
     la, lb = _log(tmp_path / "a" / "log.csv"), _log(tmp_path / "b" / "log.csv")
     assert [r["loss"] for r in la] == [r["loss"] for r in lb]
+    if aux != "0":  # the auxiliary head trains but stays out of the servable checkpoint
+        assert float(la[-1]["aux_mask"]) > 0 and float(la[-1]["aux_xyz"]) > 0
+        assert not any(k.startswith("aux") for k in a)
 
 
 @pytest.mark.slow

@@ -39,7 +39,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from crt6d.model import geometry as geo
-from crt6d.model.crop import crop_affine, crop_image, square_box_np
+from crt6d.model.crop import crop_affine, crop_image, crop_intrinsics_np, square_box_np
 from crt6d.model.data import augment as aug
 from crt6d.model.data.augment import AugmentConfig
 from crt6d.model.data.bop import BopDataset, BopImage, GtInstance, VisibilityFilter
@@ -81,8 +81,11 @@ class SampleConfig:
     bbox: str = "visib"
     zoom: ZoomInConfig | None = field(default_factory=ZoomInConfig)
     augment: AugmentConfig | None = field(default_factory=AugmentConfig)
+    aux_stride: int = 0
 
     def __post_init__(self) -> None:
+        if self.aux_stride and (self.aux_stride < 1 or self.input_size % self.aux_stride):
+            raise ValueError(f"SampleConfig.aux_stride must divide input_size, got {self.aux_stride}")
         if self.bbox not in ("visib", "obj"):
             raise ValueError(f"SampleConfig.bbox must be 'visib' or 'obj', got {self.bbox!r}")
         if self.input_size < 8:
@@ -111,17 +114,49 @@ def _mask_bbox(mask: np.ndarray, H: np.ndarray | None = None) -> np.ndarray | No
     return np.array([pts[:, 0].min(), pts[:, 1].min(), pts[:, 0].max(), pts[:, 1].max()])
 
 
-def _crop(img: np.ndarray, box: np.ndarray, s: int, H: np.ndarray | None) -> np.ndarray:
+def _crop(img: np.ndarray, box: np.ndarray, s: int, H: np.ndarray | None,
+          interpolation: int = cv2.INTER_LINEAR) -> np.ndarray:
     """crop_image of ``img`` warped by ``H`` (None: no warp). Unless the crop shrinks by more than 2x
     (then crop_image's anti-aliasing path on the fully warped image), the roll and the crop are one
-    perspective warp straight to s x s: one interpolation, and no full-size intermediate image."""
+    perspective warp straight to s x s: one interpolation, and no full-size intermediate image.
+    ``INTER_NEAREST`` (depth) always warps directly."""
     if H is None:
-        return crop_image(img, box, s)
+        return crop_image(img, box, s, interpolation)
     M = np.vstack([crop_affine(box, s), [0.0, 0.0, 1.0]]) @ H
-    if s / float(box[2]) < 0.5:
+    if s / float(box[2]) < 0.5 and interpolation == cv2.INTER_LINEAR:
         return crop_image(aug.warp_homography(img, H), box, s)
-    return cv2.warpPerspective(img, M, (s, s), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+    return cv2.warpPerspective(img, M, (s, s), flags=interpolation, borderMode=cv2.BORDER_CONSTANT,
                                borderValue=0)
+
+
+def _aux_targets(depth: np.ndarray | None, mask: np.ndarray | None, R: np.ndarray, t: np.ndarray,
+                 Kc: np.ndarray, diameter: float, stride: int) -> dict:
+    """Dense auxiliary targets on the s/stride grid from the crop's depth (mm, 0 = none) and visible
+    mask (uint8 0/255), both s x s: ``aux_mask`` [1,g,g] = visible fraction of each cell; ``xyz``
+    [3,g,g] = mean model coordinates / diameter of the cell's visible pixels with depth
+    (``R^T (d K_c^-1 [u, v, 1] - t)``); ``xyz_weight`` [1,g,g] = 1 where more than half of the cell has
+    both. Without depth (or mask) the corresponding weights are 0."""
+    if depth is None and mask is None:
+        raise ValueError("aux targets need a depth or a mask crop")
+    s = (depth if depth is not None else mask).shape[0]
+    g = s // stride
+    vis = (mask > 127).astype(np.float32) if mask is not None else np.zeros((s, s), np.float32)
+    frac = vis.reshape(g, stride, g, stride).mean(axis=(1, 3))
+    xyz = np.zeros((3, g, g), np.float32)
+    wgt = np.zeros((1, g, g), np.float32)
+    if depth is not None and mask is not None:
+        ok = vis * (depth > 0)
+        v, u = np.mgrid[0:s, 0:s].astype(np.float64)
+        rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(Kc).T  # [s,s,3], z = 1
+        cam = rays * depth[..., None].astype(np.float64)
+        model = (cam - t) @ R / diameter  # row-vector form of R^T (X - t)
+        okc = ok.reshape(g, stride, g, stride)
+        n = okc.sum(axis=(1, 3))
+        summed = (model * ok[..., None]).reshape(g, stride, g, stride, 3).sum(axis=(1, 3))
+        xyz = (summed / np.maximum(n, 1)[..., None]).transpose(2, 0, 1).astype(np.float32)
+        wgt = (n > 0.5 * stride * stride).astype(np.float32)[None]
+    return {"aux_mask": torch.from_numpy(frac[None].astype(np.float32)), "xyz": torch.from_numpy(xyz),
+            "xyz_weight": torch.from_numpy(wgt)}
 
 
 def _to_xywh(b: np.ndarray) -> np.ndarray:
@@ -223,7 +258,8 @@ class TrainSamples(Dataset):
         replace_bg = (A is not None and inst.mask_visib_path is not None and A.p_background > 0
                       and rng.random() < A.p_background)
         mask = None
-        if replace_bg or (rotate and inst.mask_visib_path is not None):
+        aux = cfg.aux_stride > 0
+        if replace_bg or ((rotate or aux) and inst.mask_visib_path is not None):
             mask = inst.load_mask_visib().astype(np.uint8) * 255
 
         bbox = self._base_bbox(inst, oidx, R, t, K)  # (x0, y0, x1, y1)
@@ -262,6 +298,13 @@ class TrainSamples(Dataset):
             crop = self._photometric(crop, rng, A)
 
         out = _targets(R, t, box, K, self.objects.keypoints[oidx], s)
+        if aux:
+            depth = _crop(im.load_depth(), box, s, H, cv2.INTER_NEAREST) if im.depth_path is not None else None
+            mcrop = _crop(mask, box, s, H) if mask is not None else None
+            if depth is None and mcrop is None:
+                mcrop = np.zeros((s, s), np.uint8)
+            out.update(_aux_targets(depth, mcrop, R, t, crop_intrinsics_np(K, box, s),
+                                    float(self.objects.diameters[oidx]), cfg.aux_stride))
         out["image"] = _image_tensor(crop)
         out["obj_idx"] = torch.tensor(oidx, dtype=torch.long)
         out["obj_id"] = torch.tensor(inst.obj_id, dtype=torch.long)

@@ -4,6 +4,11 @@ The paper's recipe: the CRT-6D objective (:mod:`.loss`), Ranger (RAdam + Lookahe
 then cosine annealing from 85% of training, batch 32 by default, no lower backbone LR; bf16 autocast
 where the hardware supports it (CPUs with AVX512-BF16/AMX, CUDA GPUs with bf16), channels_last.
 
+Two options leave the paper's recipe, for from-scratch training on a small budget (README): ``--optim
+adamw`` (AdamW without weight decay instead of Ranger) and ``--aux W`` (a training-only dense
+auxiliary loss on the backbone, :mod:`.aux`; needs depth and visible masks in the data). Both are off
+by default.
+
 Run folder ``--out RUN``: ``state.pt`` (weights, optimiser incl. Lookahead slow weights, scheduler,
 step, RNG, config, object set; read back with ``weights_only=True``), ``model.safetensors`` (the
 servable checkpoint, refreshed at every checkpoint), ``log.csv`` (one row per logged step) and
@@ -142,7 +147,8 @@ def train(args) -> dict:
         hp = {"iters": args.iters, "init": args.init, "batch": args.batch, "lr": args.lr, "seed": args.seed,
               "lambda_schedule": args.lambda_schedule, "alpha": args.alpha, "data": args.data,
               "data_weights": args.data_weights, "amp": args.amp, "preset": args.preset,
-              "min_visib": args.min_visib, "augment": not args.no_augment, "optim": args.optim}
+              "min_visib": args.min_visib, "augment": not args.no_augment, "optim": args.optim,
+              "aux": args.aux}
     iters, batch, seed = hp["iters"], hp["batch"], hp["seed"]
     if args.iters and state is not None and args.iters != iters:
         hp["iters"] = iters = args.iters  # allow extending a run (the schedule stretches)
@@ -153,10 +159,21 @@ def train(args) -> dict:
         model.load_state_dict(init.model.state_dict())  # fine-tune: weights only, fresh optimiser
     model = model.to(device).to(memory_format=torch.channels_last)
     loss_fn = PoseLoss(objects, alpha=hp["alpha"]).to(device)
+    aux_w = float(hp.get("aux", 0.0))
+    aux_head = aux_loss = None
+    train_net = model
+    if aux_w > 0:
+        from crt6d.model.train.aux import AuxHead, AuxLoss, TrainNet
+
+        if config.n_levels < 3:
+            raise SystemExit("crt6d train: --aux needs n_levels >= 3 (it reads the s/8 and s/16 maps)")
+        aux_head = AuxHead(config.d_model).to(device).to(memory_format=torch.channels_last)
+        aux_loss = AuxLoss([len(sy) > 1 for sy in objects.symmetries]).to(device)
+        train_net = TrainNet(model, aux_head)
     if hp.get("optim", "ranger") == "adamw":
-        opt = torch.optim.AdamW(model.parameters(), lr=hp["lr"], weight_decay=0.0)
+        opt = torch.optim.AdamW(train_net.parameters(), lr=hp["lr"], weight_decay=0.0)
     else:
-        opt = Ranger(model.parameters(), lr=hp["lr"])
+        opt = Ranger(train_net.parameters(), lr=hp["lr"])
     anneal_from = int(0.85 * iters)
 
     def lr_factor(step: int) -> float:
@@ -168,17 +185,20 @@ def train(args) -> dict:
     step = 0
     if state is not None:
         model.load_state_dict(state["model"])
+        if aux_head is not None:
+            aux_head.load_state_dict(state["aux"])
         opt.load_state_dict(state["optim"])
         sched.load_state_dict(state["sched"])
         step = int(state["step"])
         torch.set_rng_state(state["rng"])
-    net = model
+    net = train_net
     if world > 1:
-        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
+        net = torch.nn.parallel.DistributedDataParallel(train_net, device_ids=[device.index] if device.type == "cuda" else None,
                                                         find_unused_parameters=True)
 
     datasets = [BopDataset(d) for d in hp["data"]]
-    sample_cfg = SampleConfig(input_size=config.input_size, min_visib_fract=hp["min_visib"])
+    sample_cfg = SampleConfig(input_size=config.input_size, min_visib_fract=hp["min_visib"],
+                              aux_stride=8 if aux_w > 0 else 0)
     if not hp.get("augment", True):
         sample_cfg = dataclasses.replace(sample_cfg, augment=None, zoom=None)
     samples = TrainSamples(datasets, objects, sample_cfg, seed=seed)
@@ -202,7 +222,8 @@ def train(args) -> dict:
     log_path = out / "log.csv"
     n_t = config.n_refiners + 1
     fields = (["step", "lr", "lambda", "loss", "crops_per_s"] + [f"L{i}" for i in range(n_t)]
-              + [f"re{i}_deg" for i in range(n_t)] + [f"te{i}_mm" for i in range(n_t)])
+              + [f"re{i}_deg" for i in range(n_t)] + [f"te{i}_mm" for i in range(n_t)]
+              + (["aux_mask", "aux_xyz"] if aux_w > 0 else []))
     if rank == 0 and (state is None or not log_path.exists()):
         with open(log_path, "w", newline="") as f:
             csv.writer(f).writerow(fields)
@@ -214,6 +235,8 @@ def train(args) -> dict:
         st = {"model": model.state_dict(), "optim": opt.state_dict(), "sched": sched.state_dict(), "step": step,
               "rng": torch.get_rng_state(), "config": config.model_dump_json(), "objects_meta": json.dumps(obj_meta),
               "objects_arrays": {k: torch.from_numpy(v) for k, v in arrays.items()}, "hparams": json.dumps(hp)}
+        if aux_head is not None:
+            st["aux"] = aux_head.state_dict()
         tmp = state_path.with_suffix(".tmp")
         torch.save(st, tmp)
         os.replace(tmp, state_path)
@@ -225,7 +248,7 @@ def train(args) -> dict:
         bar = tqdm(total=iters, initial=step, disable=rank != 0 or args.quiet, dynamic_ncols=True, desc="train")
     except ImportError:  # pragma: no cover
         bar = None
-    model.train()
+    train_net.train()
     it = iter(loader)
     t_log, n_log = time.perf_counter(), 0
     last = {}
@@ -239,12 +262,19 @@ def train(args) -> dict:
         lam = lambda_at(step, iters, config.n_refiners, hp["lambda_schedule"])
         with torch.autocast(device.type, dtype=amp or torch.float32, enabled=amp is not None):
             outp = net(imgs, idx, box, K)
+        if aux_head is not None:
+            outp, aux_pred = outp
         loss, parts = loss_fn(outp, R_gt, g_gt, idx, lam)
+        if aux_head is not None:
+            la, aux_parts = aux_loss(aux_pred, b["aux_mask"].to(device), b["xyz"].to(device),
+                                     b["xyz_weight"].to(device), idx)
+            loss = loss + aux_w * la
+            parts.update(aux_parts)
         opt.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()
         if args.clip > 0:
             scaler.unscale_(opt)
-            torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip)
+            torch.nn.utils.clip_grad_norm_(train_net.parameters(), args.clip)
         scaler.step(opt)
         scaler.update()
         sched.step()
@@ -263,6 +293,8 @@ def train(args) -> dict:
             row.update({f"L{i}": float(parts["L"][i]) for i in range(n_t)})
             row.update({f"re{i}_deg": float(re[i]) for i in range(n_t)})
             row.update({f"te{i}_mm": float(te[i]) for i in range(n_t)})
+            if aux_head is not None:
+                row.update({k: float(parts[k]) for k in ("aux_mask", "aux_xyz")})
             last = row
             t_log, n_log = time.perf_counter(), 0
             if rank == 0:
@@ -304,6 +336,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="ranger (the paper's RAdam + Lookahead) or adamw (no weight decay; learns much faster "
                          "from scratch on a CPU budget, see README)")
     ap.add_argument("--alpha", type=float, default=3.0)
+    ap.add_argument("--aux", type=float, default=0.0,
+                    help="weight of the training-only dense auxiliary loss (visible mask + model coordinates "
+                         "from depth, model/train/aux.py); 0 = the paper's objective alone")
     ap.add_argument("--lambda-schedule", default="paper", choices=["paper", "coarse_first", "constant"])
     ap.add_argument("--min-visib", type=float, default=0.1)
     ap.add_argument("--seed", type=int, default=0)
