@@ -90,3 +90,19 @@ def test_aux_loss_semantics():
 def test_aux_head_shape():
     feats = [torch.randn(2, 32, 16, 16), torch.randn(2, 32, 8, 8), torch.randn(2, 32, 4, 4), torch.randn(2, 32, 2, 2)]
     assert AuxHead(32, hidden=16)(feats).shape == (2, 4, 8, 8)
+
+
+def test_decode_cache_changes_nothing(renders):
+    ds, objects = renders
+    cfg = SampleConfig(input_size=64, aux_stride=8)
+    plain = TrainSamples(ds, objects, cfg, seed=2)
+    cached = TrainSamples(ds, objects, cfg, seed=2, cache_mb=64)
+    for k in list(range(len(plain))) + [len(plain) + 1, 1]:  # a second epoch and repeats hit the cache
+        a, b = plain[k], cached[k]
+        assert a.keys() == b.keys()
+        for key in a:
+            assert torch.equal(a[key], b[key]), key
+    assert cached.cache.used > 0
+    tiny = TrainSamples(ds, objects, cfg, seed=2, cache_mb=1)  # 1 MB: holds at most a few images
+    tiny[0], tiny[1]
+    assert tiny.cache.used <= 1024 * 1024

@@ -187,6 +187,38 @@ def _image_tensor(crop: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(crop.transpose(2, 0, 1))).float().div_(255.0)
 
 
+# ----------------------------------------------------------------------------------------- decode cache
+class DecodeCache:
+    """Decoded images kept in memory up to ``max_bytes`` (first come, first kept; nothing evicted).
+
+    Decoding dominates the cost of a training sample (a 16-bit depth PNG alone is ~10 ms), and training
+    revisits every image each epoch, so keeping what was decoded roughly halves the loader's CPU time
+    from the second epoch on. Masks are stored bit-packed. Each DataLoader worker has its own cache.
+    Purely a speed-up: a sample is the same with or without it."""
+
+    def __init__(self, max_bytes: int) -> None:
+        self.max_bytes = int(max_bytes)
+        self.used = 0
+        self._store: dict = {}
+
+    def get(self, key, load, pack: bool = False) -> np.ndarray:
+        hit = self._store.get(key)
+        if hit is not None:
+            if pack:
+                arr, shape = hit
+                return np.unpackbits(arr, count=shape[0] * shape[1]).reshape(shape).astype(bool)
+            return hit
+        value = load()
+        stored = (np.packbits(value.ravel()), value.shape) if pack else value
+        size = stored[0].nbytes if pack else value.nbytes
+        if self.used + size <= self.max_bytes:
+            if not pack:
+                value.setflags(write=False)
+            self._store[key] = stored
+            self.used += size
+        return value
+
+
 # ----------------------------------------------------------------------------------------- dataset
 class TrainSamples(Dataset):
     """torch Dataset of training crops over ``datasets`` for the objects in ``objects``.
@@ -203,8 +235,9 @@ class TrainSamples(Dataset):
     """
 
     def __init__(self, datasets: Sequence[BopDataset] | BopDataset, objects: ObjectSet,
-                 config: SampleConfig | None = None, seed: int = 0) -> None:
+                 config: SampleConfig | None = None, seed: int = 0, cache_mb: int = 0) -> None:
         self.datasets = [datasets] if isinstance(datasets, BopDataset) else list(datasets)
+        self.cache = DecodeCache(cache_mb * 1024 * 1024) if cache_mb > 0 else None
         self.objects = objects
         self.config = config or SampleConfig()
         self.seed = int(seed)
@@ -237,6 +270,9 @@ class TrainSamples(Dataset):
         i, epoch = int(k) % n, int(k) // n
         return self.sample(i, np.random.default_rng((self.seed, epoch, i)))
 
+    def _load(self, key, load, pack: bool = False) -> np.ndarray:
+        return load() if self.cache is None else self.cache.get(key, load, pack)
+
     # -- one sample
     def _base_bbox(self, inst: GtInstance, oidx: int, R, t, K) -> np.ndarray | None:
         b = inst.bbox_visib if self.config.bbox == "visib" else inst.bbox_obj
@@ -250,7 +286,7 @@ class TrainSamples(Dataset):
         s = cfg.input_size
         di, im, inst = self.record(i)
         oidx = self.objects.index_of(inst.obj_id)
-        img = im.load_bgr()  # channels flipped on the crop, not the full image
+        img = self._load(("bgr", im.rgb_path), im.load_bgr)  # channels flipped on the crop, not the full image
         K, R, t = im.K.astype(np.float64), inst.R.astype(np.float64), inst.t.astype(np.float64)
         pts = self.objects.model_points[oidx].astype(np.float64)
 
@@ -260,7 +296,7 @@ class TrainSamples(Dataset):
         mask = None
         aux = cfg.aux_stride > 0
         if replace_bg or ((rotate or aux) and inst.mask_visib_path is not None):
-            mask = inst.load_mask_visib().astype(np.uint8) * 255
+            mask = self._load(("mask", inst.mask_visib_path), inst.load_mask_visib, pack=True).astype(np.uint8) * 255
 
         bbox = self._base_bbox(inst, oidx, R, t, K)  # (x0, y0, x1, y1)
         H = None  # in-plane roll homography (old image px -> new image px)
@@ -299,7 +335,8 @@ class TrainSamples(Dataset):
 
         out = _targets(R, t, box, K, self.objects.keypoints[oidx], s)
         if aux:
-            depth = _crop(im.load_depth(), box, s, H, cv2.INTER_NEAREST) if im.depth_path is not None else None
+            depth = (_crop(self._load(("depth", im.depth_path), im.load_depth), box, s, H, cv2.INTER_NEAREST)
+                     if im.depth_path is not None else None)
             mcrop = _crop(mask, box, s, H) if mask is not None else None
             if depth is None and mcrop is None:
                 mcrop = np.zeros((s, s), np.uint8)
@@ -326,7 +363,7 @@ class TrainSamples(Dataset):
         A = self.config.augment
         if rng.random() < A.p_background_image:
             _, im, _ = self.record(int(rng.integers(len(self._items))))
-            other = im.load_bgr()
+            other = self._load(("bgr", im.rgb_path), im.load_bgr)
             h, w = other.shape[:2]
             side = rng.uniform(0.2, 1.0) * min(h, w)
             cx, cy = rng.uniform(side / 2, w - side / 2), rng.uniform(side / 2, h - side / 2)

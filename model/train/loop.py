@@ -201,7 +201,7 @@ def train(args) -> dict:
                               aux_stride=8 if aux_w > 0 else 0)
     if not hp.get("augment", True):
         sample_cfg = dataclasses.replace(sample_cfg, augment=None, zoom=None)
-    samples = TrainSamples(datasets, objects, sample_cfg, seed=seed)
+    samples = TrainSamples(datasets, objects, sample_cfg, seed=seed, cache_mb=args.cache_mb)
     weights = None
     if hp.get("data_weights"):
         d = samples.dataset_index()
@@ -344,6 +344,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--cache-mb", type=int, default=4096,
+                    help="decoded-image memory cache per loader worker, MB (0 = off; a speed-up only)")
     ap.add_argument("--device", default="auto")
     ap.add_argument("--amp", default="auto", choices=["auto", "bf16", "fp16", "off"])
     ap.add_argument("--clip", type=float, default=10.0, help="gradient-norm clip (0 = off)")
