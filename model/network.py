@@ -93,8 +93,12 @@ class CRT6D(nn.Module):
 
     def decode(self, feats: list[torch.Tensor], obj_idx: torch.Tensor, box: torch.Tensor, K: torch.Tensor,
                init_R: torch.Tensor | None = None, init_t: torch.Tensor | None = None,
-               n_iter: int | None = None, return_attention: bool = False) -> PoseOutput:
-        """Coarse pose (or the given one) and ``n_iter`` refinements. See :meth:`forward`."""
+               n_iter: int | None = None, return_attention: bool = False,
+               restart: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None) -> PoseOutput:
+        """Coarse pose (or the given one) and ``n_iter`` refinements. See :meth:`forward`.
+
+        ``restart = (R [B,3,3], t [B,3] mm, mask [B] bool)`` (training only): iteration 0 stays the
+        coarse pose, but where ``mask`` is set the cascade starts from (R, t) instead of it."""
         s = self.input_size
         n_iter = len(self.refiners) if n_iter is None else int(n_iter)
         if not 0 <= n_iter <= len(self.refiners):
@@ -125,6 +129,14 @@ class CRT6D(nn.Module):
             return R, t, uv
 
         _, _, uv = record(R_allo, gamma)
+        if restart is not None:
+            rR, rt, rmask = restart
+            with torch.autocast(dev.type, enabled=False):
+                rR, rt = rR.to(dev, torch.float32), rt.to(dev, torch.float32)
+                m = rmask.to(dev)[:, None]
+                gamma = torch.where(m, G.t_to_gamma(rt, box, K, s), gamma)
+                R_allo = torch.where(m[..., None], G.ego_to_allo(rR, rt), R_allo)
+                uv = torch.where(m[..., None], G.project_points(kp3d, rR, rt, K), uv)
         query = (self.query_kp.weight[None] + self.query_obj(obj_idx)[:, None]
                  + self.query_xyz(kp3d / self.diameters[obj_idx][:, None, None])).to(feats[0].dtype)
         for i in range(n_iter):
@@ -149,15 +161,17 @@ class CRT6D(nn.Module):
 
     def forward(self, images: torch.Tensor, obj_idx: torch.Tensor, box: torch.Tensor, K: torch.Tensor,
                 init_R: torch.Tensor | None = None, init_t: torch.Tensor | None = None,
-                n_iter: int | None = None, return_attention: bool = False) -> PoseOutput:
+                n_iter: int | None = None, return_attention: bool = False,
+                restart: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None) -> PoseOutput:
         """Estimate and refine the pose of B crops.
 
         images [B,3,s,s] RGB in [0,1]; obj_idx [B] long (index into the object set, not the BOP id);
         box [B,3] square crop (cx, cy, side) in full-image px; K [B,3,3] full-image intrinsics;
         init_R [B,3,3], init_t [B,3] mm: optional initial poses (refine-only, iteration 0 = them);
-        n_iter: refinement steps (default: all refiners). Returns :class:`PoseOutput` with T = n_iter+1.
+        n_iter: refinement steps (default: all refiners); restart: see :meth:`decode` (training only).
+        Returns :class:`PoseOutput` with T = n_iter+1.
         """
-        return self.decode(self.encode(images), obj_idx, box, K, init_R, init_t, n_iter, return_attention)
+        return self.decode(self.encode(images), obj_idx, box, K, init_R, init_t, n_iter, return_attention, restart)
 
 
 def build_model(config: ModelConfig, objects: ObjectSet) -> CRT6D:

@@ -200,3 +200,18 @@ def test_gt_box_jitter_is_seeded_and_bounded():
     a = run.jitter_bbox((0, 0, 10, 10), 0.2, np.random.default_rng(1))
     assert a == run.jitter_bbox((0, 0, 10, 10), 0.2, np.random.default_rng(1))
     assert run.jitter_bbox((1, 2, 3, 4), 0.0, rng) == (1.0, 2.0, 3.0, 4.0)
+
+
+def test_eval_init_gt_noise_refine_only(ckpt, tiny_bop, capsys):
+    base = ["--checkpoint", str(ckpt[0]), "--data", str(tiny_bop), "--split", "test", "--no-vsd"]
+    # zero noise: iteration 0 is the ground truth itself, so every valid target is exact there
+    s = _run(base + ["--init-gt-noise", "0", "0", "0"], capsys)
+    it0 = s["iterations"]["0"]["overall"]
+    assert it0["add_s_0.02d"] == 100.0 and it0["2deg2cm"] == 100.0, it0
+    assert s["boxes"]["init"]["sigma_rot_deg"] == 0.0
+    # 15 deg / 5% / 10% noise: iteration 0 is no longer exact, and the noise is seeded
+    a = _run(base + ["--init-gt-noise", "15", "0.05", "0.1", "--seed", "3"], capsys)
+    b = _run(base + ["--init-gt-noise", "15", "0.05", "0.1", "--seed", "3"], capsys)
+    assert a["iterations"]["0"]["overall"]["2deg2cm"] < 100.0
+    assert a["iterations"] == b["iterations"]
+    assert run.main(base + ["--init-gt-noise", "1", "-1", "0"]) == 2

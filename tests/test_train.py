@@ -61,10 +61,10 @@ def test_loss_falls(one_image, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("optim,aux", [("ranger", "0"), ("adamw", "1")])
-def test_resume_reproduces_uninterrupted(tiny_data, tmp_path, optim, aux):
+@pytest.mark.parametrize("optim,aux,restart", [("ranger", "0", "0"), ("adamw", "1", "0.5")])
+def test_resume_reproduces_uninterrupted(tiny_data, tmp_path, optim, aux, restart):
     common = ["--iters", "8", "--batch", "4", "--lr", "1e-3", "--log-every", "2", "--ckpt-every", "100",
-              "--optim", optim, "--aux", aux]
+              "--optim", optim, "--aux", aux, "--refine-from-gt", restart]
     assert train_main(_args(tiny_data, tmp_path / "a", *common)) == 0
     assert train_main(_args(tiny_data, tmp_path / "b", *common, "--stop-after", "3")) == 0
     assert train_main(_args(tiny_data, tmp_path / "b", *common, "--resume")) == 0

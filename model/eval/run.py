@@ -60,6 +60,8 @@ class CropRequest:
     bbox: tuple[float, float, float, float]
     score: float = 1.0
     gt_id: int | None = None
+    init_R: np.ndarray | None = None  # refine-only start (eval --init-gt-noise): [3,3], t [3] mm
+    init_t: np.ndarray | None = None
 
 
 @dataclass
@@ -94,6 +96,7 @@ class EvalConfig:
     max_images: int | None = None
     progress: bool = True
     vsd: str = "auto"  # auto | off
+    init_gt_noise: tuple[float, float, float] | None = None  # (deg, crop sides, log-depth) sigmas
 
 
 def jitter_bbox(bbox, f: float, rng: np.random.Generator) -> tuple[float, float, float, float]:
@@ -197,6 +200,28 @@ class Predictions:
     image_size: dict[tuple[int, int], tuple[int, int]] = field(default_factory=dict)  # (width, height)
 
 
+def init_from_noisy_gt(requests: Sequence[CropRequest], gts_by_key: dict, images: dict, s: int,
+                       noise: tuple[float, float, float], seed: int) -> list[CropRequest]:
+    """Give every GT-box request a refine-only start: its GT pose perturbed as in training
+    (:func:`crt6d.model.train.perturb.perturb_poses`, sigmas ``noise``), seeded, in request order."""
+    import dataclasses
+
+    import torch
+
+    from crt6d.model.crop import square_box_np
+    from crt6d.model.train.perturb import perturb_poses
+
+    if not requests:
+        return list(requests)
+    gt = {(g.scene_id, g.im_id, g.gt_id): g for gl in gts_by_key.values() for g in gl}
+    R = torch.from_numpy(np.stack([gt[(r.scene_id, r.im_id, r.gt_id)].R for r in requests])).double()
+    t = torch.from_numpy(np.stack([gt[(r.scene_id, r.im_id, r.gt_id)].t for r in requests])).double()
+    box = torch.from_numpy(np.stack([square_box_np(r.bbox, 1.2) for r in requests])).double()
+    K = torch.from_numpy(np.stack([images[(r.scene_id, r.im_id)].K for r in requests])).double()
+    Rp, tp = perturb_poses(R, t, box, K, s, torch.Generator().manual_seed(seed), *noise)
+    return [dataclasses.replace(r, init_R=Rp[i].numpy(), init_t=tp[i].numpy()) for i, r in enumerate(requests)]
+
+
 def run_model(loaded, images: dict, requests: Sequence[CropRequest], n_iter: int | None, batch: int,
               device: str, progress: bool) -> Predictions:
     """Crop, batch and run the network over ``requests`` (sorted by image so each image is decoded
@@ -245,10 +270,14 @@ def run_model(loaded, images: dict, requests: Sequence[CropRequest], n_iter: int
                 image_time[key] += time.perf_counter() - t0
             t0 = time.perf_counter()
             x = torch.from_numpy(np.stack(crops)).to(device).permute(0, 3, 1, 2).float().div_(255.0)
+            init_R = init_t = None
+            if requests[idx[0]].init_R is not None:
+                init_R = torch.as_tensor(np.stack([requests[i].init_R for i in idx]), dtype=torch.float32, device=device)
+                init_t = torch.as_tensor(np.stack([requests[i].init_t for i in idx]), dtype=torch.float32, device=device)
             out = model(x, torch.as_tensor(obj_idx, dtype=torch.long, device=device),
                         torch.as_tensor(np.stack(boxes), dtype=torch.float32, device=device),
                         torch.as_tensor(np.stack(Ks), dtype=torch.float32, device=device),
-                        None, None, n_iter=n_iter)
+                        init_R, init_t, n_iter=n_iter)
             Rb = out.R.detach().double().cpu().numpy()
             tb = out.t.detach().double().cpu().numpy()
             dt = (time.perf_counter() - t0) / len(idx)
@@ -349,6 +378,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--box-jitter", type=float, default=0.0, help="with --boxes gt: jitter centre/size by U(-F,F) (default 0)")
     p.add_argument("--seed", type=int, default=0, help="seed of the box jitter")
     p.add_argument("--iterations", type=int, default=None, help="refinement iterations (default: all refiners)")
+    p.add_argument("--init-gt-noise", type=float, nargs=3, default=None, metavar=("DEG", "XY", "Z"),
+                   help="refine-only evaluation: start every crop from its GT pose perturbed by these sigmas "
+                        "(rotation deg per axis, centre in crop sides, log depth), seeded by --seed; "
+                        "iteration 0 is then the noisy start, e.g. 15 0.05 0.1")
     p.add_argument("--batch", type=int, default=16, help="crops per forward pass")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:0)")
     p.add_argument("--out", type=Path, default=None,
@@ -427,6 +460,12 @@ def evaluate(cfg: EvalConfig, log=print) -> dict:
         requests = gt_requests(gts, valid, bboxes, cfg.box_jitter, cfg.seed)
         boxes_info = {"source": "gt", "field": "bbox_visib", "jitter": cfg.box_jitter, "seed": cfg.seed,
                       "scale": 1.2}
+        if cfg.init_gt_noise is not None:
+            s_in = int(getattr(loaded.model, "input_size", None) or loaded.config.input_size)
+            requests = init_from_noisy_gt(requests, groups_gt, images, s_in, cfg.init_gt_noise, cfg.seed)
+            boxes_info["init"] = {"source": "ground truth + noise (iteration 0 = the noisy start, refine-only)",
+                                  "sigma_rot_deg": cfg.init_gt_noise[0], "sigma_xy_crop": cfg.init_gt_noise[1],
+                                  "sigma_log_depth": cfg.init_gt_noise[2], "seed": cfg.seed}
     else:
         dets = load_detections(Path(cfg.boxes))
         requests = detection_requests(dets, targets)
@@ -561,6 +600,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.boxes != "gt" and not Path(args.boxes).is_file():
         print(f"crt6d eval: --boxes must be 'gt' or an existing detections JSON, got {args.boxes!r}", file=sys.stderr)
         return 2
+    if args.boxes != "gt" and args.init_gt_noise:
+        print("crt6d eval: --init-gt-noise applies to --boxes gt only", file=sys.stderr)
+        return 2
+    if args.init_gt_noise and min(args.init_gt_noise) < 0:
+        print("crt6d eval: --init-gt-noise values must be >= 0", file=sys.stderr)
+        return 2
     if args.boxes != "gt" and args.box_jitter:
         print("crt6d eval: --box-jitter applies to --boxes gt only", file=sys.stderr)
         return 2
@@ -568,7 +613,8 @@ def main(argv: list[str] | None = None) -> int:
                      box_jitter=args.box_jitter, seed=args.seed, iterations=args.iterations, batch=args.batch,
                      device=args.device, out=args.out, csv_per_iteration=args.csv_per_iteration,
                      models=args.models, max_images=args.max_images,
-                     progress=not args.no_progress, vsd="off" if args.no_vsd else "auto")
+                     progress=not args.no_progress, vsd="off" if args.no_vsd else "auto",
+                     init_gt_noise=tuple(args.init_gt_noise) if args.init_gt_noise else None)
     if cfg.out is not None:
         try:
             results.parse_result_filename(cfg.out)

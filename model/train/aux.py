@@ -58,6 +58,6 @@ class TrainNet(nn.Module):
         super().__init__()
         self.model, self.aux = model, aux
 
-    def forward(self, images, obj_idx, box, K):
+    def forward(self, images, obj_idx, box, K, restart=None):
         feats = self.model.encode(images)
-        return self.model.decode(feats, obj_idx, box, K), self.aux(feats)
+        return self.model.decode(feats, obj_idx, box, K, restart=restart), self.aux(feats)

@@ -105,6 +105,7 @@ def train(args) -> dict:
     from crt6d.model.network import build_model
     from crt6d.model.objects import ObjectSet
     from crt6d.model.train.loss import PoseLoss, lambda_at
+    from crt6d.model.train.perturb import perturb_poses
     from crt6d.model.train.ranger import Ranger
 
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -148,7 +149,9 @@ def train(args) -> dict:
               "lambda_schedule": args.lambda_schedule, "alpha": args.alpha, "data": args.data,
               "data_weights": args.data_weights, "amp": args.amp, "preset": args.preset,
               "min_visib": args.min_visib, "augment": not args.no_augment, "optim": args.optim,
-              "aux": args.aux}
+              "aux": args.aux, "refine_from_gt": args.refine_from_gt or 0.0}
+    if state is not None and args.refine_from_gt is not None:
+        hp["refine_from_gt"] = args.refine_from_gt  # may change on resume (a training-only option)
     iters, batch, seed = hp["iters"], hp["batch"], hp["seed"]
     if args.iters and state is not None and args.iters != iters:
         hp["iters"] = iters = args.iters  # allow extending a run (the schedule stretches)
@@ -260,8 +263,15 @@ def train(args) -> dict:
         idx, box, K = b["obj_idx"].to(device), b["box"].to(device), b["K"].to(device)
         R_gt, t_gt, g_gt = b["R"].to(device), b["t"].to(device), b["gamma"].to(device)
         lam = lambda_at(step, iters, config.n_refiners, hp["lambda_schedule"])
+        restart = None
+        p_gt = float(hp.get("refine_from_gt", 0.0))
+        if p_gt > 0 and config.n_refiners > 0:
+            gen = torch.Generator().manual_seed(seed * 1_000_003 + step * world + rank)
+            mask = torch.rand(imgs.shape[0], generator=gen) < p_gt
+            Rp, tp = perturb_poses(R_gt.float(), t_gt.float(), box.float(), K.float(), config.input_size, gen)
+            restart = (Rp, tp, mask.to(device))
         with torch.autocast(device.type, dtype=amp or torch.float32, enabled=amp is not None):
-            outp = net(imgs, idx, box, K)
+            outp = net(imgs, idx, box, K, restart=restart) if restart is not None else net(imgs, idx, box, K)
         if aux_head is not None:
             outp, aux_pred = outp
         loss, parts = loss_fn(outp, R_gt, g_gt, idx, lam)
@@ -336,6 +346,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="ranger (the paper's RAdam + Lookahead) or adamw (no weight decay; learns much faster "
                          "from scratch on a CPU budget, see README)")
     ap.add_argument("--alpha", type=float, default=3.0)
+    ap.add_argument("--refine-from-gt", type=float, default=None, metavar="P",
+                    help="training only: with probability P per crop the refiner cascade starts from the ground "
+                         "truth perturbed by ~15 deg / 5%% of the crop / 10%% depth (model/train/perturb.py) "
+                         "instead of the coarse pose, so the refiners learn local corrections (default 0; "
+                         "can be changed on --resume)")
     ap.add_argument("--aux", type=float, default=0.0,
                     help="weight of the training-only dense auxiliary loss (visible mask + model coordinates "
                          "from depth, model/train/aux.py); 0 = the paper's objective alone")
