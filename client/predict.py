@@ -6,7 +6,7 @@
                   --detections dets.json --out overlay.png [--trace] [--iterations N]
     crt6d predict --server grpc://localhost:50051 --sample [--out overlay.png]
 
-``--server`` picks the transport: ``http(s)://`` -> REST, ``grpc(s)://`` (or bare ``host:port``) -> gRPC.
+``--server`` (default ``$CRT6D_SERVER``, else the local ``crt6d serve``'s REST port) picks the transport: ``http(s)://`` -> REST, ``grpc(s)://`` (or bare ``host:port``) -> gRPC.
 ``--sample`` sends the bundled sample (``crt6d/client/samples/sample_request.json`` + ``sample.png``).
 File formats: see :mod:`crt6d.client._cli_io`. Exit status: 0 ok, 1 the server returned an error,
 2 bad command line / files.
@@ -18,6 +18,7 @@ import argparse
 import dataclasses
 import base64
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Sequence, TextIO
@@ -28,12 +29,16 @@ from ._cli_io import add_connection_args, client_kwargs, load_camera, load_detec
 from ._exceptions import CRT6DError
 from .types import Camera, EstimateRequest, EstimateResponse, ObjectInfo, Options
 
+DEFAULT_SERVER = "http://127.0.0.1:8080"  # REST port of a local `crt6d serve` (service.config)
+
 SAMPLES = Path(__file__).resolve().parent / "samples"
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="crt6d predict", description=__doc__.split("\n\n")[0].replace("``", ""))
-    p.add_argument("--server", required=True, help="http://host:8080 (REST) or grpc://host:50051 (gRPC)")
+    p.add_argument("--server", default=os.environ.get("CRT6D_SERVER", DEFAULT_SERVER),
+                   help="http://host:8080 (REST) or grpc://host:50051 (gRPC); default $CRT6D_SERVER, else "
+                        f"{DEFAULT_SERVER} (a local `crt6d serve`)")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--image", help="image file (PNG/JPEG), sent as is")
     src.add_argument("--sample", action="store_true", help="send the bundled sample request")

@@ -86,3 +86,13 @@ def test_percentile_and_stream_rejects_rest():
 
     with pytest.raises(SystemExit):
         stream.main(["--server", "http://x:1", "--frames", ".", "--camera", "c", "--detections", "d"])
+
+
+def test_predict_server_defaults_to_local_serve(monkeypatch):
+    from crt6d.client import predict
+
+    monkeypatch.delenv("CRT6D_SERVER", raising=False)
+    assert predict.build_parser().parse_args(["--sample"]).server == "http://127.0.0.1:8080"
+    monkeypatch.setenv("CRT6D_SERVER", "grpc://pose-host:50051")
+    assert predict.build_parser().parse_args(["--sample"]).server == "grpc://pose-host:50051"
+    assert predict.build_parser().parse_args(["--sample", "--server", "http://x:1"]).server == "http://x:1"

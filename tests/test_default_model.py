@@ -8,9 +8,10 @@ from crt6d.model.checkpoint import default_checkpoint_path, load_checkpoint, rea
 
 LMO_IDS = [1, 5, 6, 8, 9, 10, 11, 12]
 # Floors on 6 fresh LM-O renders (seed 424242, GT boxes), final iteration, from measurements (README,
-# "Training and evaluation"). Measured for the bundled model of 2026-12-12: AUC of ADD(-S) 23.8%, ADD(-S)@0.1d
-# 0.0%; a random-weight model on the same renders: AUC 10.8%, ADD(-S)@0.1d 3.1%. So ADD(-S)@0.1d does not yet
-# tell the two apart on this set and the AUC is the floor that can fail; raise both when the model improves.
+# "Training and evaluation"). Measured: session 2's bundled model AUC of ADD(-S) 23.9%, ADD(-S)@0.1d 0.0%
+# (session 1's: 23.8% / 0.0%); a random-weight model on the same renders: AUC 10.8%, ADD(-S)@0.1d 3.1%.
+# ADD(-S)@0.1d does not yet tell trained from random apart on this small set (32 targets), so the AUC is
+# the floor that can fail; raise both when the model improves.
 AUC_FLOOR = 18.0
 ADD_S_FLOOR = 0.0
 
