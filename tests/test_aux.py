@@ -39,7 +39,7 @@ def test_xyz_targets_project_into_their_cells(renders, roll):
         o = int(d["obj_idx"])
         w = d["xyz_weight"][0].numpy() > 0
         assert d["xyz"].shape == (3, s // stride, s // stride) and d["aux_mask"].shape == (1, s // stride, s // stride)
-        assert np.all(d["aux_mask"].numpy()[0][w] > 0.5)
+        assert np.all(d["aux_mask"].numpy()[0][w] > 0.5) and float(d["aux_mask_weight"]) == 1.0
         if not w.any():
             continue
         pts = d["xyz"].numpy().transpose(1, 2, 0)[w].astype(np.float64) * objects.diameters[o]  # model mm
@@ -85,6 +85,12 @@ def test_aux_loss_semantics():
     assert abs(parts["aux_xyz"].item() - 0.1) < 1e-5
     _, parts = loss(off, mask, xyz, weight, torch.tensor([1, 1]))
     assert parts["aux_xyz"].item() == 0.0
+    # a crop without a mask target does not count in the mask loss
+    junk = torch.cat([torch.full_like(logits, 9.0), xyz], 1)
+    junk[1, 0] = logits[1, 0]
+    _, parts = loss(junk, mask, xyz, weight, torch.tensor([0, 1]), torch.tensor([0.0, 1.0]))
+    ref = torch.nn.functional.binary_cross_entropy_with_logits(logits[1:], mask[1:])
+    assert torch.isclose(parts["aux_mask"], ref)
 
 
 def test_aux_head_shape():
@@ -106,3 +112,15 @@ def test_decode_cache_changes_nothing(renders):
     tiny = TrainSamples(ds, objects, cfg, seed=2, cache_mb=1)  # 1 MB: holds at most a few images
     tiny[0], tiny[1]
     assert tiny.cache.used <= 1024 * 1024
+
+
+def test_aux_without_masks_has_no_mask_target(renders, tmp_path):
+    import shutil
+
+    ds, objects = renders
+    root = tmp_path / "nomask"
+    shutil.copytree(ds.split_root, root)
+    for d in root.rglob("mask_visib"):
+        shutil.rmtree(d)
+    d = TrainSamples(BopDataset(root), objects, SampleConfig(input_size=64, aux_stride=8), seed=1)[0]
+    assert float(d["aux_mask_weight"]) == 0.0 and float(d["xyz_weight"].sum()) == 0.0

@@ -135,7 +135,8 @@ def _aux_targets(depth: np.ndarray | None, mask: np.ndarray | None, R: np.ndarra
     mask (uint8 0/255), both s x s: ``aux_mask`` [1,g,g] = visible fraction of each cell; ``xyz``
     [3,g,g] = mean model coordinates / diameter of the cell's visible pixels with depth
     (``R^T (d K_c^-1 [u, v, 1] - t)``); ``xyz_weight`` [1,g,g] = 1 where more than half of the cell has
-    both. Without depth (or mask) the corresponding weights are 0."""
+    both; ``aux_mask_weight`` [] = 0 without a mask (the mask target is then unknown, not empty).
+    Without depth (or mask) the corresponding weights are 0."""
     if depth is None and mask is None:
         raise ValueError("aux targets need a depth or a mask crop")
     s = (depth if depth is not None else mask).shape[0]
@@ -156,7 +157,8 @@ def _aux_targets(depth: np.ndarray | None, mask: np.ndarray | None, R: np.ndarra
         xyz = (summed / np.maximum(n, 1)[..., None]).transpose(2, 0, 1).astype(np.float32)
         wgt = (n > 0.5 * stride * stride).astype(np.float32)[None]
     return {"aux_mask": torch.from_numpy(frac[None].astype(np.float32)), "xyz": torch.from_numpy(xyz),
-            "xyz_weight": torch.from_numpy(wgt)}
+            "xyz_weight": torch.from_numpy(wgt),
+            "aux_mask_weight": torch.tensor(1.0 if mask is not None else 0.0)}
 
 
 def _to_xywh(b: np.ndarray) -> np.ndarray:

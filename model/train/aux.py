@@ -42,10 +42,13 @@ class AuxLoss(nn.Module):
         self.register_buffer("symmetric", torch.tensor(symmetric, dtype=torch.bool))
 
     def forward(self, pred: torch.Tensor, aux_mask: torch.Tensor, xyz: torch.Tensor, xyz_weight: torch.Tensor,
-                obj_idx: torch.Tensor) -> tuple[torch.Tensor, dict]:
-        """pred [B,4,g,g]; aux_mask [B,1,g,g] in [0,1]; xyz [B,3,g,g]; xyz_weight [B,1,g,g] -> (loss, parts)."""
+                obj_idx: torch.Tensor, mask_weight: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
+        """pred [B,4,g,g]; aux_mask [B,1,g,g] in [0,1]; xyz [B,3,g,g]; xyz_weight [B,1,g,g];
+        mask_weight [B] (0 = this crop has no mask target; default all 1) -> (loss, parts)."""
         pred = pred.float()
-        l_mask = F.binary_cross_entropy_with_logits(pred[:, :1], aux_mask.float())
+        bce = F.binary_cross_entropy_with_logits(pred[:, :1], aux_mask.float(), reduction="none").flatten(1).mean(1)
+        mw = torch.ones_like(bce) if mask_weight is None else mask_weight.float().reshape(-1)
+        l_mask = (bce * mw).sum() / mw.sum().clamp_min(1.0)
         w = xyz_weight.float() * (~self.symmetric[obj_idx]).float()[:, None, None, None]
         l_xyz = ((pred[:, 1:] - xyz.float()).abs() * w).sum() / (3 * w.sum()).clamp_min(1.0)
         return l_mask + l_xyz, {"aux_mask": l_mask.detach(), "aux_xyz": l_xyz.detach()}

@@ -277,7 +277,7 @@ def train(args) -> dict:
         loss, parts = loss_fn(outp, R_gt, g_gt, idx, lam)
         if aux_head is not None:
             la, aux_parts = aux_loss(aux_pred, b["aux_mask"].to(device), b["xyz"].to(device),
-                                     b["xyz_weight"].to(device), idx)
+                                     b["xyz_weight"].to(device), idx, b["aux_mask_weight"].to(device))
             loss = loss + aux_w * la
             parts.update(aux_parts)
         opt.zero_grad(set_to_none=True)
