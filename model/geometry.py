@@ -39,6 +39,19 @@ def rot6d_to_matrix(x: torch.Tensor) -> torch.Tensor:
     return torch.stack([X, Y, Z], dim=-1)
 
 
+def axis_angle_to_matrix(w: torch.Tensor) -> torch.Tensor:
+    """[..., 3] rotation vectors (radians) -> [..., 3, 3] (Rodrigues)."""
+    theta = w.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    k = w / theta
+    z = torch.zeros_like(k[..., 0])
+    Kx = torch.stack([torch.stack([z, -k[..., 2], k[..., 1]], -1),
+                      torch.stack([k[..., 2], z, -k[..., 0]], -1),
+                      torch.stack([-k[..., 1], k[..., 0], z], -1)], -2)
+    th = theta[..., None]
+    eye = torch.eye(3, dtype=w.dtype, device=w.device).expand(Kx.shape)
+    return eye + torch.sin(th) * Kx + (1 - torch.cos(th)) * (Kx @ Kx)
+
+
 def matrix_to_rot6d(R: torch.Tensor) -> torch.Tensor:
     """[..., 3, 3] -> [..., 6]: the first two columns, concatenated."""
     return torch.cat([R[..., :, 0], R[..., :, 1]], dim=-1)

@@ -120,23 +120,26 @@ class CRT6D(nn.Module):
         Rs, ts, gs, kps, Ras = [], [], [], [], []
         locs, weights = [], []
 
-        def record(R_allo, gamma):
+        def pose(R_allo, gamma):
             with torch.autocast(dev.type, enabled=False):
                 t = G.gamma_to_t(gamma, box, K, s)
                 R = G.allo_to_ego(R_allo, t)
-                uv = G.project_points(kp3d, R, t, K)
+                return R, t, G.project_points(kp3d, R, t, K)
+
+        def record(R_allo, gamma):
+            R, t, uv = pose(R_allo, gamma)
             Rs.append(R); ts.append(t); gs.append(gamma); kps.append(uv); Ras.append(R_allo)
             return R, t, uv
 
         _, _, uv = record(R_allo, gamma)
-        if restart is not None:
+        if restart is not None:  # the cascade's start differs from the recorded iteration 0
             rR, rt, rmask = restart
             with torch.autocast(dev.type, enabled=False):
                 rR, rt = rR.to(dev, torch.float32), rt.to(dev, torch.float32)
                 m = rmask.to(dev)[:, None]
                 gamma = torch.where(m, G.t_to_gamma(rt, box, K, s), gamma)
                 R_allo = torch.where(m[..., None], G.ego_to_allo(rR, rt), R_allo)
-                uv = torch.where(m[..., None], G.project_points(kp3d, rR, rt, K), uv)
+            _, _, uv = pose(R_allo, gamma)
         query = (self.query_kp.weight[None] + self.query_obj(obj_idx)[:, None]
                  + self.query_xyz(kp3d / self.diameters[obj_idx][:, None, None])).to(feats[0].dtype)
         for i in range(n_iter):

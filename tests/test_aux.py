@@ -124,3 +124,7 @@ def test_aux_without_masks_has_no_mask_target(renders, tmp_path):
         shutil.rmtree(d)
     d = TrainSamples(BopDataset(root), objects, SampleConfig(input_size=64, aux_stride=8), seed=1)[0]
     assert float(d["aux_mask_weight"]) == 0.0 and float(d["xyz_weight"].sum()) == 0.0
+    for d in root.rglob("depth"):  # neither masks nor depth: still no targets, and no error
+        shutil.rmtree(d)
+    d = TrainSamples(BopDataset(root), objects, SampleConfig(input_size=64, aux_stride=8), seed=1)[0]
+    assert float(d["aux_mask_weight"]) == 0.0 and float(d["xyz_weight"].sum()) == 0.0

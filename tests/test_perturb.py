@@ -11,14 +11,14 @@ from crt6d.model import geometry as G
 from crt6d.model.config import get_preset
 from crt6d.model.network import build_model
 from crt6d.model.objects import procedural_object_set
-from crt6d.model.train.perturb import axis_angle_to_matrix, perturb_poses
+from crt6d.model.train.perturb import perturb_poses
 
 
 def test_axis_angle_matches_opencv():
     rng = np.random.default_rng(0)
     for w in rng.normal(size=(20, 3)) * 1.5:
         ref, _ = cv2.Rodrigues(w)
-        got = axis_angle_to_matrix(torch.from_numpy(w)).numpy()
+        got = G.axis_angle_to_matrix(torch.from_numpy(w)).numpy()
         assert np.allclose(got, ref, atol=1e-12)
 
 
@@ -26,7 +26,7 @@ def test_perturbation_statistics():
     B, s = 4000, 128
     gen = torch.Generator().manual_seed(3)
     w = torch.randn(B, 3, generator=gen, dtype=torch.float64)
-    R = axis_angle_to_matrix(w)
+    R = G.axis_angle_to_matrix(w)
     t = torch.stack([torch.zeros(B), torch.zeros(B), torch.full((B,), 800.0)], 1).double() + torch.randn(B, 3, dtype=torch.float64) * 50
     K = torch.tensor([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]], dtype=torch.float64).expand(B, 3, 3)
     box = torch.cat([(G.project_points(torch.zeros(B, 1, 3, dtype=torch.float64), R, t, K)[:, 0]), torch.full((B, 1), 150.0, dtype=torch.float64)], 1)
@@ -54,7 +54,7 @@ def test_network_restart_path():
     idx = torch.tensor([0, 1, 2])
     box = torch.tensor([[320.0, 240.0, 120.0]] * B)
     K = torch.tensor([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]]).expand(B, 3, 3)
-    R = axis_angle_to_matrix(torch.tensor([[0.3, -0.2, 0.1], [1.0, 0.5, -0.4], [0.0, 2.0, 0.3]]))
+    R = G.axis_angle_to_matrix(torch.tensor([[0.3, -0.2, 0.1], [1.0, 0.5, -0.4], [0.0, 2.0, 0.3]]))
     t = torch.tensor([[0.0, 0.0, 700.0], [10.0, -5.0, 650.0], [-8.0, 4.0, 720.0]])
     with torch.no_grad():
         plain = m(x, idx, box, K)

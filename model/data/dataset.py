@@ -130,16 +130,13 @@ def _crop(img: np.ndarray, box: np.ndarray, s: int, H: np.ndarray | None,
 
 
 def _aux_targets(depth: np.ndarray | None, mask: np.ndarray | None, R: np.ndarray, t: np.ndarray,
-                 Kc: np.ndarray, diameter: float, stride: int) -> dict:
+                 Kc: np.ndarray, diameter: float, s: int, stride: int) -> dict:
     """Dense auxiliary targets on the s/stride grid from the crop's depth (mm, 0 = none) and visible
-    mask (uint8 0/255), both s x s: ``aux_mask`` [1,g,g] = visible fraction of each cell; ``xyz``
+    mask (uint8 0/255), both s x s or None: ``aux_mask`` [1,g,g] = visible fraction of each cell; ``xyz``
     [3,g,g] = mean model coordinates / diameter of the cell's visible pixels with depth
     (``R^T (d K_c^-1 [u, v, 1] - t)``); ``xyz_weight`` [1,g,g] = 1 where more than half of the cell has
     both; ``aux_mask_weight`` [] = 0 without a mask (the mask target is then unknown, not empty).
     Without depth (or mask) the corresponding weights are 0."""
-    if depth is None and mask is None:
-        raise ValueError("aux targets need a depth or a mask crop")
-    s = (depth if depth is not None else mask).shape[0]
     g = s // stride
     vis = (mask > 127).astype(np.float32) if mask is not None else np.zeros((s, s), np.float32)
     frac = vis.reshape(g, stride, g, stride).mean(axis=(1, 3))
@@ -340,10 +337,8 @@ class TrainSamples(Dataset):
             depth = (_crop(self._load(("depth", im.depth_path), im.load_depth), box, s, H, cv2.INTER_NEAREST)
                      if im.depth_path is not None else None)
             mcrop = _crop(mask, box, s, H) if mask is not None else None
-            if depth is None and mcrop is None:
-                mcrop = np.zeros((s, s), np.uint8)
             out.update(_aux_targets(depth, mcrop, R, t, crop_intrinsics_np(K, box, s),
-                                    float(self.objects.diameters[oidx]), cfg.aux_stride))
+                                    float(self.objects.diameters[oidx]), s, cfg.aux_stride))
         out["image"] = _image_tensor(crop)
         out["obj_idx"] = torch.tensor(oidx, dtype=torch.long)
         out["obj_id"] = torch.tensor(inst.obj_id, dtype=torch.long)

@@ -20,6 +20,9 @@ import torch.nn.functional as F
 from torch import nn
 
 
+STRIDE = 8  # the head predicts at s/8; the dataset's aux targets must use the same grid
+
+
 class AuxHead(nn.Module):
     def __init__(self, d_model: int, hidden: int = 64) -> None:
         super().__init__()

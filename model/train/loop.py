@@ -4,10 +4,11 @@ The paper's recipe: the CRT-6D objective (:mod:`.loss`), Ranger (RAdam + Lookahe
 then cosine annealing from 85% of training, batch 32 by default, no lower backbone LR; bf16 autocast
 where the hardware supports it (CPUs with AVX512-BF16/AMX, CUDA GPUs with bf16), channels_last.
 
-Two options leave the paper's recipe, for from-scratch training on a small budget (README): ``--optim
-adamw`` (AdamW without weight decay instead of Ranger) and ``--aux W`` (a training-only dense
-auxiliary loss on the backbone, :mod:`.aux`; needs depth and visible masks in the data). Both are off
-by default.
+Three options leave the paper's recipe, for from-scratch training on a small budget (README):
+``--optim adamw`` (AdamW without weight decay instead of Ranger), ``--aux W`` (a training-only dense
+auxiliary loss on the backbone, :mod:`.aux`; uses depth and visible masks where the data has them) and
+``--refine-from-gt P`` (part of the refiner cascades start from perturbed ground truth,
+:mod:`.perturb`). All are off by default.
 
 Run folder ``--out RUN``: ``state.pt`` (weights, optimiser incl. Lookahead slow weights, scheduler,
 step, RNG, config, object set; read back with ``weights_only=True``), ``model.safetensors`` (the
@@ -164,8 +165,10 @@ def train(args) -> dict:
     loss_fn = PoseLoss(objects, alpha=hp["alpha"]).to(device)
     aux_w = float(hp.get("aux", 0.0))
     aux_head = aux_loss = None
+    aux_stride = 0
     train_net = model
     if aux_w > 0:
+        from crt6d.model.train.aux import STRIDE as aux_stride
         from crt6d.model.train.aux import AuxHead, AuxLoss, TrainNet
 
         if config.n_levels < 3:
@@ -201,7 +204,7 @@ def train(args) -> dict:
 
     datasets = [BopDataset(d) for d in hp["data"]]
     sample_cfg = SampleConfig(input_size=config.input_size, min_visib_fract=hp["min_visib"],
-                              aux_stride=8 if aux_w > 0 else 0)
+                              aux_stride=aux_stride)
     if not hp.get("augment", True):
         sample_cfg = dataclasses.replace(sample_cfg, augment=None, zoom=None)
     samples = TrainSamples(datasets, objects, sample_cfg, seed=seed, cache_mb=args.cache_mb)

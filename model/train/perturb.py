@@ -15,19 +15,6 @@ import torch
 from crt6d.model import geometry as G
 
 
-def axis_angle_to_matrix(w: torch.Tensor) -> torch.Tensor:
-    """[..., 3] rotation vectors (radians) -> [..., 3, 3] (Rodrigues)."""
-    theta = w.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    k = w / theta
-    z = torch.zeros_like(k[..., 0])
-    Kx = torch.stack([torch.stack([z, -k[..., 2], k[..., 1]], -1),
-                      torch.stack([k[..., 2], z, -k[..., 0]], -1),
-                      torch.stack([-k[..., 1], k[..., 0], z], -1)], -2)
-    th = theta[..., None]
-    eye = torch.eye(3, dtype=w.dtype, device=w.device).expand(Kx.shape)
-    return eye + torch.sin(th) * Kx + (1 - torch.cos(th)) * (Kx @ Kx)
-
-
 def perturb_poses(R: torch.Tensor, t: torch.Tensor, box: torch.Tensor, K: torch.Tensor, s: int,
                   generator: torch.Generator, rot_deg: float = 15.0, xy: float = 0.05, z: float = 0.1
                   ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -42,5 +29,5 @@ def perturb_poses(R: torch.Tensor, t: torch.Tensor, box: torch.Tensor, K: torch.
     gamma = G.t_to_gamma(t, box, K, s)
     gamma = torch.cat([gamma[:, :2] + randn(B, 2) * xy, gamma[:, 2:3] * torch.exp(randn(B, 1) * z)], dim=1)
     t_new = G.gamma_to_t(gamma, box, K, s)
-    R_allo = axis_angle_to_matrix(w) @ G.ego_to_allo(R, t)
+    R_allo = G.axis_angle_to_matrix(w) @ G.ego_to_allo(R, t)
     return G.allo_to_ego(R_allo, t_new), t_new
