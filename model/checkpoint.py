@@ -78,7 +78,7 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> Loa
         raise ValueError(f"{path}: unsupported checkpoint format {meta.get('crt6d_format')!r} "
                          f"(this version reads {FORMAT_VERSION!r})")
     tensors = load_file(str(path))
-    config = ModelConfig.model_validate_json(meta["config"])
+    config = ModelConfig.from_stored_json(meta["config"])
     arrays = {k[len("objects."):]: v.float().numpy() for k, v in tensors.items() if k.startswith("objects.")}
     objects = ObjectSet.from_dict(json.loads(meta["objects"]), arrays)
     config = config.model_copy(update={"pretrained_backbone": None})

@@ -31,6 +31,9 @@ class ModelConfig(BaseModel):
     coarse_channels: int = Field(64, ge=8, description="1x1 reduction of F3 before the coarse MLP")
     coarse_hidden: int = Field(512, ge=32)
     detach_pose: bool = Field(True, description="stop gradients through the pose between refiners")
+    head_activation: Literal["relu", "gelu"] = Field(
+        "gelu", description="nonlinearity of the coarse and refiner MLP heads; with relu every refiner head "
+                            "died in from-scratch AdamW training (README), checkpoints older than this field are relu")
     pretrained_backbone: str | None = Field(
         None, description="path to torchvision ImageNet weights; 'auto' looks in the torch hub cache")
 
@@ -45,6 +48,16 @@ class ModelConfig(BaseModel):
         if self.d_model % 4:
             raise ValueError("d_model must be divisible by 4 (2D sinusoidal embedding)")
         return self
+
+    @classmethod
+    def from_stored_json(cls, text: str) -> "ModelConfig":
+        """A config read back from a checkpoint or run state; ones written before ``head_activation``
+        existed were built with relu heads."""
+        import json
+
+        data = json.loads(text)
+        data.setdefault("head_activation", "relu")
+        return cls.model_validate(data)
 
 
 PRESETS: dict[str, ModelConfig] = {

@@ -103,3 +103,32 @@ def test_checkpoint_round_trip(tmp_path):
     with torch.no_grad():
         c = load_checkpoint(p2).model(x, torch.tensor([0, 1]), box, K)
     assert (c.t - a.t).abs().max() < 50  # mm, random weights amplify bf16 rounding
+
+
+def test_checkpoints_before_head_activation_load_with_relu_heads(tmp_path):
+    """A checkpoint written before ``head_activation`` existed (no such key in its config) is rebuilt with
+    the relu heads it was trained with; new ones carry the field."""
+    import json
+
+    from safetensors.torch import load_file, save_file
+
+    from crt6d.model.checkpoint import load_checkpoint, read_metadata, save_checkpoint
+    from crt6d.model.config import ModelConfig, get_preset
+    from crt6d.model.network import build_model
+
+    objs = objects()
+    cfg = get_preset("tiny", head_activation="relu")
+    torch.manual_seed(0)
+    m = build_model(cfg, objs).eval()
+    p = save_checkpoint(tmp_path / "new.safetensors", m, cfg, objs)
+    meta = read_metadata(p)
+    assert json.loads(meta["config"])["head_activation"] == "relu"
+    old_cfg = json.loads(meta["config"])
+    del old_cfg["head_activation"]
+    old = tmp_path / "old.safetensors"
+    save_file(load_file(str(p)), str(old), metadata={**meta, "config": json.dumps(old_cfg)})
+    L = load_checkpoint(old)
+    assert L.config.head_activation == "relu" and isinstance(L.model.refiners[0].head[1], torch.nn.ReLU)
+    assert isinstance(L.model.coarse.fc2[0], torch.nn.ReLU)
+    assert get_preset("tiny").head_activation == "gelu"
+    assert ModelConfig.from_stored_json(get_preset("cpu").model_dump_json()).head_activation == "gelu"

@@ -131,3 +131,40 @@ def test_backbone_loads_imagenet_weights_from_disk(tmp_path, objects):
     assert torch.equal(m.backbone.layers[3][1].conv2.weight, ref.layer4[1].conv2.weight)
     with pytest.raises(FileNotFoundError):
         build_model(get_preset("tiny", pretrained_backbone=str(tmp_path / "missing.pth")), objects)
+
+
+def test_refiners_learn_to_correct_noisy_poses(objects):
+    """Trained alone on fixed features, the cascade must learn to pull perturbed poses towards the truth
+    (this failed with relu heads once every hidden unit was off), and its head units stay alive."""
+    from crt6d.model.train.loss import PoseLoss
+    from crt6d.model.train.perturb import perturb_poses
+
+    torch.manual_seed(1)
+    model = build_model(get_preset("tiny"), objects)
+    n = 12
+    imgs, _, box, K = batch(n, seed=3)
+    idx = torch.arange(n) % 3
+    g = torch.Generator().manual_seed(4)
+    R_gt = G.axis_angle_to_matrix(torch.randn(n, 3, generator=g))
+    t_gt = G.gamma_to_t(torch.tensor([[0.0, 0.0, 1.0]]).repeat(n, 1), box, K, 64)
+    R0, t0 = perturb_poses(R_gt, t_gt, box, K, 64, g, rot_deg=15.0)
+    with torch.no_grad():
+        feats = [f.detach() for f in model.encode(imgs)]
+    loss_fn = PoseLoss(objects)
+    params = [p for name, p in model.named_parameters() if name.startswith(("refiners", "query_"))]
+    opt = torch.optim.AdamW(params, lr=3e-3, weight_decay=0.0)
+    gamma_gt = G.t_to_gamma(t_gt, box, K, 64)
+    hidden = []
+    hook = model.refiners[-1].head[1].register_forward_hook(lambda m, i, o: hidden.append(o.detach()))
+    for _ in range(80):
+        out = model.decode(feats, idx, box, K, init_R=R0, init_t=t0)
+        loss, parts = loss_fn(out, R_gt, gamma_gt, idx, 0.0)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    hook.remove()
+    L = parts["L"]
+    assert L[-1] < 0.5 * L[0], L  # iteration 3 at most half the error of the given (perturbed) pose
+    err = G.rotation_angle_deg(out.R.detach(), R_gt[:, None]).mean(0)
+    assert err[-1] < err[0] - 5.0, err
+    assert (hidden[-1].abs() > 1e-6).any(0).float().mean() > 0.5  # most head units still carry signal

@@ -90,3 +90,29 @@ def test_init_from_checkpoint(tiny_data, tmp_path):
     # lr 0: the weights are the initial checkpoint's (BatchNorm running stats still move)
     same = [k for k in wa if "running" not in k and "num_batches" not in k]
     assert all(torch.equal(wa[k], wb[k]) for k in same)
+
+
+@pytest.mark.slow
+def test_init_with_reinit_and_override(tiny_data, tmp_path):
+    """--reinit keeps the init's weights except the named prefixes; --override changes its config."""
+    import json
+
+    from safetensors import safe_open
+
+    common = ["--iters", "2", "--batch", "4", "--log-every", "1", "--ckpt-every", "100", "--lr", "0"]
+    assert train_main(_args(tiny_data, tmp_path / "a", "--override", '{"head_activation": "relu"}', *common)) == 0
+    a = tmp_path / "a" / "model.safetensors"
+    assert train_main(_args(tiny_data, tmp_path / "b", "--init", str(a), "--override", '{"head_activation": "gelu"}',
+                            "--reinit", "refiners", "query_", "--seed", "7", *common)) == 0
+    b = tmp_path / "b" / "model.safetensors"
+    wa, wb = load_file(str(a)), load_file(str(b))
+    fresh = [k for k in wa if k.startswith(("model.refiners", "model.query_"))]
+    kept = [k for k in wa if k not in fresh and "running" not in k and "num_batches" not in k]
+    assert fresh and kept
+    assert all(torch.equal(wa[k], wb[k]) for k in kept)
+    for k in ("model.query_kp.weight", "model.refiners.0.head.0.weight", "model.refiners.2.self_attn1.in_proj_weight"):
+        assert not torch.equal(wa[k], wb[k]), k  # freshly drawn (another seed), not the init's
+    with safe_open(str(b), "pt") as f:
+        assert json.loads(f.metadata()["config"])["head_activation"] == "gelu"
+    with pytest.raises(SystemExit, match="does not fit"):  # a prefix that leaves the init's refiners unloaded
+        train_main(_args(tiny_data, tmp_path / "c", "--init", str(a), "--override", '{"n_refiners": 2}', *common))

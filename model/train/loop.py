@@ -132,7 +132,7 @@ def train(args) -> dict:
         print(f"crt6d train: --resume but no {state_path}; starting fresh", file=sys.stderr)
 
     if state is not None:
-        config = ModelConfig.model_validate_json(state["config"])
+        config = ModelConfig.from_stored_json(state["config"])
         obj_meta = json.loads(state["objects_meta"])
         objects = ObjectSet.from_dict(obj_meta, {k: v.numpy() for k, v in state["objects_arrays"].items()})
         hp = json.loads(state["hparams"])
@@ -141,6 +141,8 @@ def train(args) -> dict:
 
         init = load_checkpoint(args.init)
         config, objects = init.config, init.objects
+        if args.override:  # e.g. '{"head_activation": "gelu"}' with --reinit for the changed parts
+            config = ModelConfig(**{**config.model_dump(), **json.loads(args.override)})
     else:
         overrides = json.loads(args.override) if args.override else {}
         config = get_preset(args.preset, **overrides)
@@ -150,7 +152,7 @@ def train(args) -> dict:
               "lambda_schedule": args.lambda_schedule, "alpha": args.alpha, "data": args.data,
               "data_weights": args.data_weights, "amp": args.amp, "preset": args.preset,
               "min_visib": args.min_visib, "augment": not args.no_augment, "optim": args.optim,
-              "aux": args.aux, "refine_from_gt": args.refine_from_gt or 0.0}
+              "aux": args.aux, "refine_from_gt": args.refine_from_gt or 0.0, "reinit": args.reinit}
     if state is not None and args.refine_from_gt is not None:
         hp["refine_from_gt"] = args.refine_from_gt  # may change on resume (a training-only option)
     iters, batch, seed = hp["iters"], hp["batch"], hp["seed"]
@@ -159,8 +161,13 @@ def train(args) -> dict:
 
     torch.manual_seed(seed)
     model = build_model(config, objects)
-    if state is None and args.init:
-        model.load_state_dict(init.model.state_dict())  # fine-tune: weights only, fresh optimiser
+    if state is None and args.init:  # fine-tune: weights only, fresh optimiser
+        keep = {k: v for k, v in init.model.state_dict().items() if not k.startswith(tuple(args.reinit or ()))}
+        missing, unexpected = model.load_state_dict(keep, strict=False)
+        wanted = [k for k in model.state_dict() if k.startswith(tuple(args.reinit or ()))]
+        if unexpected or sorted(missing) != sorted(wanted):
+            raise SystemExit(f"crt6d train: --init {args.init} does not fit the model: missing "
+                             f"{sorted(set(missing) - set(wanted))[:5]}, unexpected {unexpected[:5]}")
     model = model.to(device).to(memory_format=torch.channels_last)
     loss_fn = PoseLoss(objects, alpha=hp["alpha"]).to(device)
     aux_w = float(hp.get("aux", 0.0))
@@ -340,7 +347,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--init", default=None, help="start from this checkpoint's weights, config and objects "
                                                  "(e.g. the bundled model); fresh optimiser and schedule")
-    ap.add_argument("--override", default=None, help="JSON of ModelConfig field overrides")
+    ap.add_argument("--reinit", nargs="+", default=None, metavar="PREFIX",
+                    help="with --init: leave the parameters whose names start with these prefixes freshly "
+                         "initialised (e.g. refiners query_ to retrain the cascade on the init's backbone)")
+    ap.add_argument("--override", default=None, help="JSON of ModelConfig field overrides (also applies on top of --init's config)")
     ap.add_argument("--out", required=True, help="run folder")
     ap.add_argument("--iters", type=int, default=20000)
     ap.add_argument("--batch", type=int, default=32)
