@@ -31,9 +31,9 @@ class ModelConfig(BaseModel):
     coarse_channels: int = Field(64, ge=8, description="1x1 reduction of F3 before the coarse MLP")
     coarse_hidden: int = Field(512, ge=32)
     detach_pose: bool = Field(True, description="stop gradients through the pose between refiners")
-    head_activation: Literal["relu", "gelu"] = Field(
-        "gelu", description="nonlinearity of the coarse and refiner MLP heads; with relu every refiner head "
-                            "died in from-scratch AdamW training (README), checkpoints older than this field are relu")
+    head_activation: Literal["relu", "gelu", "layernorm_gelu"] = Field(
+        "layernorm_gelu", description="hidden layer of the refiners' output MLP (see model/refiner.py: with relu "
+                                      "every refiner head died in training); checkpoints older than this field are relu")
     pretrained_backbone: str | None = Field(
         None, description="path to torchvision ImageNet weights; 'auto' looks in the torch hub cache")
 

@@ -28,7 +28,7 @@ from crt6d.model import geometry as G
 from crt6d.model.backbone import Backbone
 from crt6d.model.config import ModelConfig
 from crt6d.model.objects import ObjectSet
-from crt6d.model.refiner import OSKFPT, head_activation
+from crt6d.model.refiner import OSKFPT
 
 _GZ_MIN = 1e-4
 
@@ -55,14 +55,12 @@ class PoseOutput:
 class CoarseHead(nn.Module):
     """F3 [B,d,h,w] + object -> [B,9] = allocentric rot6d (6) + gamma (3, gamma_z raw)."""
 
-    def __init__(self, d_model: int, channels: int, grid: int, hidden: int, n_objects: int,
-                 activation: str = "gelu") -> None:
+    def __init__(self, d_model: int, channels: int, grid: int, hidden: int, n_objects: int) -> None:
         super().__init__()
-        act = head_activation(activation)
         self.reduce = nn.Sequential(nn.Conv2d(d_model, channels, 1), nn.GroupNorm(8, channels), nn.ReLU(inplace=True))
         self.fc1 = nn.Linear(channels * grid * grid, hidden)
         self.obj = nn.Embedding(n_objects, hidden)
-        self.fc2 = nn.Sequential(act(), nn.Linear(hidden, hidden), act(), nn.Linear(hidden, 9))
+        self.fc2 = nn.Sequential(nn.ReLU(inplace=True), nn.Linear(hidden, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 9))
         with torch.no_grad():  # start near identity rotation, centred, gamma_z ~ softplus(0)
             self.fc2[-1].weight.mul_(0.01)
             self.fc2[-1].bias.copy_(torch.tensor([1.0, 0, 0, 0, 1.0, 0, 0, 0, 0]))
@@ -187,8 +185,7 @@ def build_model(config: ModelConfig, objects: ObjectSet) -> CRT6D:
     s = config.input_size
     backbone = Backbone(config.backbone, config.d_model, config.n_levels, config.pretrained_backbone)
     grid = s // 16 if config.n_levels >= 2 else s // 32
-    coarse = CoarseHead(config.d_model, config.coarse_channels, grid, config.coarse_hidden, len(objects),
-                        config.head_activation)
+    coarse = CoarseHead(config.d_model, config.coarse_channels, grid, config.coarse_hidden, len(objects))
     refiners = [OSKFPT(config.d_model, config.ffn_dim, config.n_heads, config.n_levels, config.n_points, config.dropout,
                        config.head_activation)
                 for _ in range(config.n_refiners)]

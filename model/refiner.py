@@ -12,11 +12,16 @@ Order inside a stage, as in the paper:
 
 Our choices where the paper is silent: residual + LayerNorm after each attention (DETR practice),
 one FFN after the last self-attention, the last MLP layer initialised so that a stage starts near the
-identity update (dR ~ I, dgamma ~ 0; tiny random weights, not zeros, so gradients reach every layer), a GELU
-in that MLP (with ReLU, the pooled input varies little between crops, so a hidden unit is on for all crops or
-for none, and AdamW drove every unit of every refiner head off for good: no gradient reached the refiners;
-``head_activation="relu"`` keeps old checkpoints loadable), and dR applied to the **allocentric** rotation (the network sees
+identity update (dR ~ I, dgamma ~ 0; tiny random weights, not zeros, so gradients reach every layer), a
+LayerNorm (no affine) + GELU in that MLP, and dR applied to the **allocentric** rotation (the network sees
 an object-centred crop, so its correction is allocentric too; converted back with the updated t).
+
+Why the LayerNorm in the output MLP: while the sampled features say little yet about the pose error, the
+cheapest way to lower the loss is to stop the head's output from varying, and the pooled input varies little
+between crops, so a hidden unit is on for all crops or for none. With ReLU, AdamW drove every unit of every
+refiner head off for good (no gradient reached the refiners at all); with a plain GELU, the heads of refiners
+2 and 3 were all below zero again after 500 steps. Normalising the hidden vector per crop keeps about half
+of the units on whatever the weights do. ``head_activation`` "relu" / "gelu" rebuild older checkpoints.
 """
 
 from __future__ import annotations
@@ -38,17 +43,22 @@ def sine_embedding(points: torch.Tensor, dim: int, temperature: float = 10000.0)
     return emb.flatten(-2).to(points.dtype)
 
 
-def head_activation(name: str) -> type[nn.Module]:
-    """The MLP heads' nonlinearity by name ("relu" | "gelu")."""
-    acts = {"relu": nn.ReLU, "gelu": nn.GELU}
-    if name not in acts:
-        raise ValueError(f"unknown head activation {name!r}; choose one of {sorted(acts)}")
-    return acts[name]
+def head_hidden(name: str, width: int) -> list[nn.Module]:
+    """The output MLP's hidden nonlinearity by name: "relu", "gelu" or "layernorm_gelu" (a LayerNorm
+    without affine parameters, then GELU: every crop's hidden vector has zero mean and unit variance over
+    the units, so they cannot all be switched off together)."""
+    if name == "relu":
+        return [nn.ReLU()]
+    if name == "gelu":
+        return [nn.GELU()]
+    if name == "layernorm_gelu":
+        return [nn.LayerNorm(width, elementwise_affine=False), nn.GELU()]
+    raise ValueError(f"unknown head activation {name!r}; choose relu, gelu or layernorm_gelu")
 
 
 class OSKFPT(nn.Module):
     def __init__(self, d_model: int, ffn_dim: int, n_heads: int, n_levels: int, n_points: int, dropout: float = 0.0,
-                 activation: str = "gelu") -> None:
+                 activation: str = "layernorm_gelu") -> None:
         super().__init__()
         self.d_model = d_model
         self.self_attn1 = nn.MultiheadAttention(d_model, n_heads, dropout=dropout, batch_first=True)
@@ -60,7 +70,7 @@ class OSKFPT(nn.Module):
         self.ffn = nn.Sequential(nn.Linear(d_model, ffn_dim), nn.ReLU(inplace=True), nn.Dropout(dropout), nn.Linear(ffn_dim, d_model))
         self.norm4 = nn.LayerNorm(d_model)
         self.drop = nn.Dropout(dropout)
-        self.head = nn.Sequential(nn.Linear(d_model, d_model), head_activation(activation)(), nn.Linear(d_model, 9))
+        self.head = nn.Sequential(nn.Linear(d_model, d_model), *head_hidden(activation, d_model), nn.Linear(d_model, 9))
         with torch.no_grad():
             self.head[-1].weight.normal_(0.0, 1e-3)
             self.head[-1].bias.copy_(torch.tensor([1.0, 0, 0, 0, 1.0, 0, 0, 0, 0]))

@@ -129,6 +129,5 @@ def test_checkpoints_before_head_activation_load_with_relu_heads(tmp_path):
     save_file(load_file(str(p)), str(old), metadata={**meta, "config": json.dumps(old_cfg)})
     L = load_checkpoint(old)
     assert L.config.head_activation == "relu" and isinstance(L.model.refiners[0].head[1], torch.nn.ReLU)
-    assert isinstance(L.model.coarse.fc2[0], torch.nn.ReLU)
-    assert get_preset("tiny").head_activation == "gelu"
-    assert ModelConfig.from_stored_json(get_preset("cpu").model_dump_json()).head_activation == "gelu"
+    assert get_preset("tiny").head_activation == "layernorm_gelu"
+    assert ModelConfig.from_stored_json(get_preset("cpu").model_dump_json()).head_activation == "layernorm_gelu"

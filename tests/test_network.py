@@ -135,7 +135,7 @@ def test_backbone_loads_imagenet_weights_from_disk(tmp_path, objects):
 
 def test_refiners_learn_to_correct_noisy_poses(objects):
     """Trained alone on fixed features, the cascade must learn to pull perturbed poses towards the truth
-    (this failed with relu heads once every hidden unit was off), and its head units stay alive."""
+    (this fails with relu heads), and its head units stay alive."""
     from crt6d.model.train.loss import PoseLoss
     from crt6d.model.train.perturb import perturb_poses
 
@@ -155,7 +155,7 @@ def test_refiners_learn_to_correct_noisy_poses(objects):
     opt = torch.optim.AdamW(params, lr=3e-3, weight_decay=0.0)
     gamma_gt = G.t_to_gamma(t_gt, box, K, 64)
     hidden = []
-    hook = model.refiners[-1].head[1].register_forward_hook(lambda m, i, o: hidden.append(o.detach()))
+    hook = model.refiners[-1].head[-2].register_forward_hook(lambda m, i, o: hidden.append(o.detach()))
     for _ in range(80):
         out = model.decode(feats, idx, box, K, init_R=R0, init_t=t0)
         loss, parts = loss_fn(out, R_gt, gamma_gt, idx, 0.0)

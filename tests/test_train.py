@@ -102,7 +102,7 @@ def test_init_with_reinit_and_override(tiny_data, tmp_path):
     common = ["--iters", "2", "--batch", "4", "--log-every", "1", "--ckpt-every", "100", "--lr", "0"]
     assert train_main(_args(tiny_data, tmp_path / "a", "--override", '{"head_activation": "relu"}', *common)) == 0
     a = tmp_path / "a" / "model.safetensors"
-    assert train_main(_args(tiny_data, tmp_path / "b", "--init", str(a), "--override", '{"head_activation": "gelu"}',
+    assert train_main(_args(tiny_data, tmp_path / "b", "--init", str(a), "--override", '{"head_activation": "layernorm_gelu"}',
                             "--reinit", "refiners", "query_", "--seed", "7", *common)) == 0
     b = tmp_path / "b" / "model.safetensors"
     wa, wb = load_file(str(a)), load_file(str(b))
@@ -113,6 +113,24 @@ def test_init_with_reinit_and_override(tiny_data, tmp_path):
     for k in ("model.query_kp.weight", "model.refiners.0.head.0.weight", "model.refiners.2.self_attn1.in_proj_weight"):
         assert not torch.equal(wa[k], wb[k]), k  # freshly drawn (another seed), not the init's
     with safe_open(str(b), "pt") as f:
-        assert json.loads(f.metadata()["config"])["head_activation"] == "gelu"
+        assert json.loads(f.metadata()["config"])["head_activation"] == "layernorm_gelu"
     with pytest.raises(SystemExit, match="does not fit"):  # a prefix that leaves the init's refiners unloaded
         train_main(_args(tiny_data, tmp_path / "c", "--init", str(a), "--override", '{"n_refiners": 2}', *common))
+
+
+@pytest.mark.slow
+def test_freeze_trains_only_the_rest(tiny_data, tmp_path):
+    """--freeze backbone coarse: those weights and their BatchNorm statistics stay the init's; the refiners move."""
+    common = ["--iters", "3", "--batch", "4", "--log-every", "1", "--ckpt-every", "100"]
+    assert train_main(_args(tiny_data, tmp_path / "a", "--lr", "0", *common)) == 0
+    a = tmp_path / "a" / "model.safetensors"
+    assert train_main(_args(tiny_data, tmp_path / "b", "--init", str(a), "--freeze", "backbone", "coarse",
+                            "--optim", "adamw", "--lr", "1e-3", "--refine-from-gt", "1", *common)) == 0
+    wa, wb = load_file(str(a)), load_file(str(tmp_path / "b" / "model.safetensors"))
+    frozen = [k for k in wa if k.startswith(("model.backbone", "model.coarse"))]
+    assert any("running_mean" in k for k in frozen)
+    assert all(torch.equal(wa[k], wb[k]) for k in frozen)
+    assert not torch.equal(wa["model.refiners.0.head.3.weight"], wb["model.refiners.0.head.3.weight"])
+    with pytest.raises(SystemExit, match="nothing to train"):
+        train_main(_args(tiny_data, tmp_path / "c", "--init", str(a), "--freeze", "backbone", "coarse", "refiners",
+                         "query_", *common))

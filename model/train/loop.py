@@ -152,7 +152,8 @@ def train(args) -> dict:
               "lambda_schedule": args.lambda_schedule, "alpha": args.alpha, "data": args.data,
               "data_weights": args.data_weights, "amp": args.amp, "preset": args.preset,
               "min_visib": args.min_visib, "augment": not args.no_augment, "optim": args.optim,
-              "aux": args.aux, "refine_from_gt": args.refine_from_gt or 0.0, "reinit": args.reinit}
+              "aux": args.aux, "refine_from_gt": args.refine_from_gt or 0.0, "reinit": args.reinit,
+              "freeze": args.freeze}
     if state is not None and args.refine_from_gt is not None:
         hp["refine_from_gt"] = args.refine_from_gt  # may change on resume (a training-only option)
     iters, batch, seed = hp["iters"], hp["batch"], hp["seed"]
@@ -168,6 +169,12 @@ def train(args) -> dict:
         if unexpected or sorted(missing) != sorted(wanted):
             raise SystemExit(f"crt6d train: --init {args.init} does not fit the model: missing "
                              f"{sorted(set(missing) - set(wanted))[:5]}, unexpected {unexpected[:5]}")
+    frozen = tuple(hp.get("freeze") or ())
+    for name, p in model.named_parameters():
+        if name.startswith(frozen):
+            p.requires_grad_(False)
+    if frozen and not any(p.requires_grad for p in model.parameters()):
+        raise SystemExit(f"crt6d train: --freeze {' '.join(frozen)} leaves nothing to train")
     model = model.to(device).to(memory_format=torch.channels_last)
     loss_fn = PoseLoss(objects, alpha=hp["alpha"]).to(device)
     aux_w = float(hp.get("aux", 0.0))
@@ -184,9 +191,9 @@ def train(args) -> dict:
         aux_loss = AuxLoss([len(sy) > 1 for sy in objects.symmetries]).to(device)
         train_net = TrainNet(model, aux_head)
     if hp.get("optim", "ranger") == "adamw":
-        opt = torch.optim.AdamW(train_net.parameters(), lr=hp["lr"], weight_decay=0.0)
+        opt = torch.optim.AdamW([p for p in train_net.parameters() if p.requires_grad], lr=hp["lr"], weight_decay=0.0)
     else:
-        opt = Ranger(train_net.parameters(), lr=hp["lr"])
+        opt = Ranger([p for p in train_net.parameters() if p.requires_grad], lr=hp["lr"])
     anneal_from = int(0.85 * iters)
 
     def lr_factor(step: int) -> float:
@@ -262,6 +269,9 @@ def train(args) -> dict:
     except ImportError:  # pragma: no cover
         bar = None
     train_net.train()
+    for name, module in model.named_modules():  # frozen parts keep their BatchNorm statistics
+        if frozen and name.startswith(frozen):
+            module.eval()
     it = iter(loader)
     t_log, n_log = time.perf_counter(), 0
     last = {}
@@ -350,6 +360,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reinit", nargs="+", default=None, metavar="PREFIX",
                     help="with --init: leave the parameters whose names start with these prefixes freshly "
                          "initialised (e.g. refiners query_ to retrain the cascade on the init's backbone)")
+    ap.add_argument("--freeze", nargs="+", default=None, metavar="PREFIX",
+                    help="do not train the parameters whose names start with these prefixes (e.g. backbone "
+                         "coarse: train only the refiner cascade on an existing model; frozen modules also keep "
+                         "their BatchNorm statistics)")
     ap.add_argument("--override", default=None, help="JSON of ModelConfig field overrides (also applies on top of --init's config)")
     ap.add_argument("--out", required=True, help="run folder")
     ap.add_argument("--iters", type=int, default=20000)
