@@ -49,6 +49,10 @@ class ModelConfig(BaseModel):
             raise ValueError("d_model must be divisible by 4 (2D sinusoidal embedding)")
         return self
 
+    def with_overrides(self, **overrides) -> "ModelConfig":
+        """A validated copy with some fields changed."""
+        return ModelConfig(**{**self.model_dump(), **overrides})
+
     @classmethod
     def from_stored_json(cls, text: str) -> "ModelConfig":
         """A config read back from a checkpoint or run state; ones written before ``head_activation``
@@ -73,6 +77,4 @@ def get_preset(name: str, **overrides) -> ModelConfig:
     """A named preset, optionally with validated field overrides."""
     if name not in PRESETS:
         raise KeyError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
-    base = PRESETS[name].model_dump()
-    base.update(overrides)
-    return ModelConfig(**base)
+    return PRESETS[name].with_overrides(**overrides)

@@ -141,8 +141,8 @@ def train(args) -> dict:
 
         init = load_checkpoint(args.init)
         config, objects = init.config, init.objects
-        if args.override:  # e.g. '{"head_activation": "gelu"}' with --reinit for the changed parts
-            config = ModelConfig(**{**config.model_dump(), **json.loads(args.override)})
+        if args.override:  # e.g. '{"head_activation": "layernorm_gelu"}' with --reinit for the changed parts
+            config = config.with_overrides(**json.loads(args.override))
     else:
         overrides = json.loads(args.override) if args.override else {}
         config = get_preset(args.preset, **overrides)
@@ -163,9 +163,10 @@ def train(args) -> dict:
     torch.manual_seed(seed)
     model = build_model(config, objects)
     if state is None and args.init:  # fine-tune: weights only, fresh optimiser
-        keep = {k: v for k, v in init.model.state_dict().items() if not k.startswith(tuple(args.reinit or ()))}
+        fresh = tuple(args.reinit or ())
+        keep = {k: v for k, v in init.model.state_dict().items() if not k.startswith(fresh)}
         missing, unexpected = model.load_state_dict(keep, strict=False)
-        wanted = [k for k in model.state_dict() if k.startswith(tuple(args.reinit or ()))]
+        wanted = [k for k in model.state_dict() if k.startswith(fresh)]
         if unexpected or sorted(missing) != sorted(wanted):
             raise SystemExit(f"crt6d train: --init {args.init} does not fit the model: missing "
                              f"{sorted(set(missing) - set(wanted))[:5]}, unexpected {unexpected[:5]}")
@@ -270,7 +271,7 @@ def train(args) -> dict:
         bar = None
     train_net.train()
     for name, module in model.named_modules():  # frozen parts keep their BatchNorm statistics
-        if frozen and name.startswith(frozen):
+        if name.startswith(frozen):
             module.eval()
     it = iter(loader)
     t_log, n_log = time.perf_counter(), 0
