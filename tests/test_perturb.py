@@ -5,6 +5,7 @@ import math
 
 import cv2
 import numpy as np
+import pytest
 import torch
 
 from crt6d.model import geometry as G
@@ -43,6 +44,24 @@ def test_perturbation_statistics():
     # same generator seed, same perturbation
     Rq, tq = perturb_poses(R, t, box, K, s, torch.Generator().manual_seed(7))
     assert torch.equal(Rp, Rq) and torch.equal(tp, tq)
+
+
+def test_perturbation_min_scale():
+    """min_scale: per-crop sigmas scaled by exp(U(log m, 0)); the angle / sigma ratio keeps the chi(3)
+    law, so the mean angle is sigma sqrt(8/pi) E[scale] with E[scale] = (1 - m) / -log m."""
+    B = 6000
+    R = torch.eye(3, dtype=torch.float64).expand(B, 3, 3)
+    t = torch.tensor([0.0, 0.0, 800.0], dtype=torch.float64).expand(B, 3)
+    K = torch.tensor([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]], dtype=torch.float64).expand(B, 3, 3)
+    box = torch.tensor([325.3, 242.0, 150.0], dtype=torch.float64).expand(B, 3)
+    m = 0.1
+    Rp, tp = perturb_poses(R, t, box, K, 128, torch.Generator().manual_seed(2), rot_deg=20.0, min_scale=m)
+    ang = G.rotation_angle_deg(G.ego_to_allo(R, t), G.ego_to_allo(Rp, tp))
+    expected = 20.0 * math.sqrt(8 / math.pi) * (1 - m) / -math.log(m)
+    assert abs(ang.mean().item() - expected) < 0.05 * expected, (ang.mean().item(), expected)
+    assert (ang < 20.0 * 0.3).float().mean() > 0.2  # many small perturbations, which fixed sigmas rarely give
+    with pytest.raises(ValueError, match="min_scale"):
+        perturb_poses(R, t, box, K, 128, torch.Generator(), min_scale=0.0)
 
 
 def test_network_restart_path():

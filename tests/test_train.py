@@ -64,7 +64,7 @@ def test_loss_falls(one_image, tmp_path):
 @pytest.mark.parametrize("optim,aux,restart", [("ranger", "0", "0"), ("adamw", "1", "0.5")])
 def test_resume_reproduces_uninterrupted(tiny_data, tmp_path, optim, aux, restart):
     common = ["--iters", "8", "--batch", "4", "--lr", "1e-3", "--log-every", "2", "--ckpt-every", "100",
-              "--optim", optim, "--aux", aux, "--refine-from-gt", restart]
+              "--optim", optim, "--aux", aux, "--refine-from-gt", restart, "--perturb", "5", "0.02", "0.05"]
     assert train_main(_args(tiny_data, tmp_path / "a", *common)) == 0
     assert train_main(_args(tiny_data, tmp_path / "b", *common, "--stop-after", "3")) == 0
     assert train_main(_args(tiny_data, tmp_path / "b", *common, "--resume")) == 0
@@ -78,6 +78,23 @@ def test_resume_reproduces_uninterrupted(tiny_data, tmp_path, optim, aux, restar
     if aux != "0":  # the auxiliary head trains but stays out of the servable checkpoint
         assert float(la[-1]["aux_mask"]) > 0 and float(la[-1]["aux_xyz"]) > 0
         assert not any(k.startswith("aux") for k in a)
+
+
+@pytest.mark.slow
+def test_perturb_sets_the_restart_noise(tiny_data, tmp_path):
+    """--refine-from-gt 1: the refiners (near the identity at initialisation) start from the ground truth
+    perturbed by --perturb, so the logged rotation error after refiner 1 follows the noise."""
+    import json
+
+    common = ["--iters", "2", "--batch", "4", "--log-every", "1", "--ckpt-every", "100", "--lr", "0",
+              "--refine-from-gt", "1"]
+    assert train_main(_args(tiny_data, tmp_path / "a", "--perturb", "0", "0", "0", *common)) == 0
+    assert train_main(_args(tiny_data, tmp_path / "b", "--perturb", "20", "0.05", "0.1", *common)) == 0
+    re_a = max(float(r["re1_deg"]) for r in _log(tmp_path / "a" / "log.csv"))
+    re_b = min(float(r["re1_deg"]) for r in _log(tmp_path / "b" / "log.csv"))
+    assert re_a < 3.0 < 15.0 < re_b, (re_a, re_b)  # 20 deg per axis: ~32 deg mean angle
+    hp = json.loads(torch.load(tmp_path / "b" / "state.pt", weights_only=True)["hparams"])
+    assert hp["perturb"] == [20.0, 0.05, 0.1]
 
 
 @pytest.mark.slow

@@ -34,6 +34,8 @@ import sys
 import time
 from pathlib import Path
 
+_PERTURB = (15.0, 0.05, 0.1)  # --perturb default (perturb_poses' defaults): rot sigma deg, xy crop sides, log z
+
 
 def _amp_dtype(choice: str, device):
     import torch
@@ -153,9 +155,14 @@ def train(args) -> dict:
               "data_weights": args.data_weights, "amp": args.amp, "preset": args.preset,
               "min_visib": args.min_visib, "augment": not args.no_augment, "optim": args.optim,
               "aux": args.aux, "refine_from_gt": args.refine_from_gt or 0.0, "reinit": args.reinit,
-              "freeze": args.freeze}
+              "freeze": args.freeze, "perturb": list(args.perturb or _PERTURB),
+              "perturb_min_scale": args.perturb_min_scale or 1.0}
     if state is not None and args.refine_from_gt is not None:
         hp["refine_from_gt"] = args.refine_from_gt  # may change on resume (a training-only option)
+    if state is not None and args.perturb is not None:
+        hp["perturb"] = list(args.perturb)  # likewise
+    if state is not None and args.perturb_min_scale is not None:
+        hp["perturb_min_scale"] = args.perturb_min_scale
     iters, batch, seed = hp["iters"], hp["batch"], hp["seed"]
     if args.iters and state is not None and args.iters != iters:
         hp["iters"] = iters = args.iters  # allow extending a run (the schedule stretches)
@@ -289,7 +296,9 @@ def train(args) -> dict:
         if p_gt > 0 and config.n_refiners > 0:
             gen = torch.Generator().manual_seed(seed * 1_000_003 + step * world + rank)
             mask = torch.rand(imgs.shape[0], generator=gen) < p_gt
-            Rp, tp = perturb_poses(R_gt.float(), t_gt.float(), box.float(), K.float(), config.input_size, gen)
+            rot_deg, xy, z = hp.get("perturb") or _PERTURB
+            Rp, tp = perturb_poses(R_gt.float(), t_gt.float(), box.float(), K.float(), config.input_size, gen,
+                                   rot_deg=rot_deg, xy=xy, z=z, min_scale=float(hp.get("perturb_min_scale", 1.0)))
             restart = (Rp, tp, mask.to(device))
         with torch.autocast(device.type, dtype=amp or torch.float32, enabled=amp is not None):
             outp = net(imgs, idx, box, K, restart=restart) if restart is not None else net(imgs, idx, box, K)
@@ -379,6 +388,12 @@ def main(argv: list[str] | None = None) -> int:
                          "truth perturbed by ~15 deg / 5%% of the crop / 10%% depth (model/train/perturb.py) "
                          "instead of the coarse pose, so the refiners learn local corrections (default 0; "
                          "can be changed on --resume)")
+    ap.add_argument("--perturb", type=float, nargs=3, default=None, metavar=("ROT_DEG", "XY", "Z"),
+                    help="the --refine-from-gt noise: rotation sigma per axis (deg), crop-centre shift sigma "
+                         "(crop sides), log-depth sigma (default 15 0.05 0.1; can be changed on --resume)")
+    ap.add_argument("--perturb-min-scale", type=float, default=None, metavar="F",
+                    help="each restart's --perturb sigmas times a factor drawn log-uniformly from [F, 1] "
+                         "(default 1: fixed sigmas; can be changed on --resume)")
     ap.add_argument("--aux", type=float, default=0.0,
                     help="weight of the training-only dense auxiliary loss (visible mask + model coordinates "
                          "from depth, model/train/aux.py); 0 = the paper's objective alone")
