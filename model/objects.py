@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from crt6d.model.data.mesh import Mesh, read_ply
+from crt6d.model.eval.metrics import axis_angle_matrix
 
 LMO_NAMES = {1: "ape", 5: "can", 6: "cat", 8: "driller", 9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher"}
 
@@ -54,12 +55,6 @@ def farthest_point_sampling(points: np.ndarray, k: int) -> np.ndarray:
     return np.asarray(chosen)
 
 
-def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
-    a = axis / np.linalg.norm(axis)
-    Kx = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + math.sin(angle) * Kx + (1 - math.cos(angle)) * Kx @ Kx
-
-
 def symmetry_transforms(info: dict, n_continuous_steps: int = 36) -> np.ndarray:
     """BOP models_info entry -> [S,4,4] symmetry transforms (identity first; translation in mm)."""
     discrete = [np.eye(4)]
@@ -71,7 +66,7 @@ def symmetry_transforms(info: dict, n_continuous_steps: int = 36) -> np.ndarray:
         offset = np.asarray(sym.get("offset", [0, 0, 0]), dtype=np.float64)
         for i in range(1, n_continuous_steps):
             T = np.eye(4)
-            T[:3, :3] = _axis_angle(axis, 2 * math.pi * i / n_continuous_steps)
+            T[:3, :3] = axis_angle_matrix(axis, 2 * math.pi * i / n_continuous_steps)
             T[:3, 3] = offset - T[:3, :3] @ offset
             continuous.append(T)
     out = [c @ d for c in continuous for d in discrete]

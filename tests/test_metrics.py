@@ -266,3 +266,15 @@ def test_result_name_invalid(name, tmp_path):
         results.parse_result_filename(name)
     with pytest.raises(ValueError):
         results.write_results(tmp_path / name, [])
+
+
+def test_axis_angle_matrix_matches_opencv():
+    import cv2
+
+    from crt6d.model.eval.metrics import axis_angle_matrix
+
+    rng = np.random.default_rng(4)
+    for _ in range(10):
+        axis, angle = rng.normal(size=3) * 3.0, float(rng.uniform(-np.pi, np.pi))
+        ref, _ = cv2.Rodrigues(axis / np.linalg.norm(axis) * angle)
+        assert np.allclose(axis_angle_matrix(axis, angle), ref, atol=1e-12)

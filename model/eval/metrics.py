@@ -140,7 +140,8 @@ def as_symmetry_array(syms) -> np.ndarray:
     return out
 
 
-def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
+def axis_angle_matrix(axis, angle: float) -> np.ndarray:
+    """Rotation by ``angle`` (rad) about ``axis`` (any length, 3 values): Rodrigues' formula -> [3,3] float64."""
     axis = np.asarray(axis, np.float64).reshape(3)
     axis = axis / np.linalg.norm(axis)
     x, y, z = axis
@@ -172,7 +173,7 @@ def symmetry_transformations(model_info: Mapping, max_sym_disc_step: float = 0.0
         offset = np.asarray(sym.get("offset", [0.0, 0.0, 0.0]), np.float64).reshape(3)
         for i in range(1, n):
             T = np.eye(4)
-            T[:3, :3] = _axis_angle(sym["axis"], i * 2.0 * np.pi / n)
+            T[:3, :3] = axis_angle_matrix(sym["axis"], i * 2.0 * np.pi / n)
             T[:3, 3] = offset - T[:3, :3] @ offset
             steps.append(T)
     return np.stack([c @ d for d in disc for c in steps])
