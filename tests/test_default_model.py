@@ -8,8 +8,8 @@ from crt6d.model.checkpoint import default_checkpoint_path, load_checkpoint, rea
 
 LMO_IDS = [1, 5, 6, 8, 9, 10, 11, 12]
 # Floors on 6 fresh LM-O renders (seed 424242, GT boxes), final iteration, from measurements (README,
-# "Training and evaluation"). Measured: session 3's bundled model AUC of ADD(-S) 26.2% (iterations 0..3:
-# 23.8 / 26.1 / 26.1 / 26.2), ADD(-S)@0.1d 0.0%; session 2's 23.9% / 0.0%; a random-weight model on the same
+# "Training and evaluation"). Measured: session 4's bundled model AUC of ADD(-S) 25.8% (iterations 0..3:
+# 22.8 / 25.7 / 25.7 / 25.8), ADD(-S)@0.1d 6.25% (2 targets); session 3's 26.2% / 0.0%; session 2's 23.9% / 0.0%; a random-weight model on the same
 # renders: AUC 10.8%, ADD(-S)@0.1d 3.1%. ADD(-S)@0.1d does not yet tell trained from random apart on this
 # small set (32 targets), so the AUC is the floor that can fail; raise both when the model improves.
 AUC_FLOOR = 20.0
