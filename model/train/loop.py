@@ -34,8 +34,6 @@ import sys
 import time
 from pathlib import Path
 
-_PERTURB = (15.0, 0.05, 0.1)  # --perturb default (perturb_poses' defaults): rot sigma deg, xy crop sides, log z
-
 
 def _amp_dtype(choice: str, device):
     import torch
@@ -108,7 +106,7 @@ def train(args) -> dict:
     from crt6d.model.network import build_model
     from crt6d.model.objects import ObjectSet
     from crt6d.model.train.loss import PoseLoss, lambda_at
-    from crt6d.model.train.perturb import perturb_poses
+    from crt6d.model.train.perturb import DEFAULT_NOISE, perturb_poses
     from crt6d.model.train.ranger import Ranger
 
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -155,14 +153,13 @@ def train(args) -> dict:
               "data_weights": args.data_weights, "amp": args.amp, "preset": args.preset,
               "min_visib": args.min_visib, "augment": not args.no_augment, "optim": args.optim,
               "aux": args.aux, "refine_from_gt": args.refine_from_gt or 0.0, "reinit": args.reinit,
-              "freeze": args.freeze, "perturb": list(args.perturb or _PERTURB),
+              "freeze": args.freeze, "perturb": list(args.perturb or DEFAULT_NOISE),
               "perturb_min_scale": args.perturb_min_scale or 1.0}
-    if state is not None and args.refine_from_gt is not None:
-        hp["refine_from_gt"] = args.refine_from_gt  # may change on resume (a training-only option)
-    if state is not None and args.perturb is not None:
-        hp["perturb"] = list(args.perturb)  # likewise
-    if state is not None and args.perturb_min_scale is not None:
-        hp["perturb_min_scale"] = args.perturb_min_scale
+    if state is not None:  # training-only options that may change on resume
+        for key, value in (("refine_from_gt", args.refine_from_gt), ("perturb", args.perturb),
+                           ("perturb_min_scale", args.perturb_min_scale)):
+            if value is not None:
+                hp[key] = list(value) if isinstance(value, (list, tuple)) else value
     iters, batch, seed = hp["iters"], hp["batch"], hp["seed"]
     if args.iters and state is not None and args.iters != iters:
         hp["iters"] = iters = args.iters  # allow extending a run (the schedule stretches)
@@ -280,6 +277,9 @@ def train(args) -> dict:
     for name, module in model.named_modules():  # frozen parts keep their BatchNorm statistics
         if name.startswith(frozen):
             module.eval()
+    p_gt = float(hp.get("refine_from_gt", 0.0))
+    noise = tuple(hp.get("perturb") or DEFAULT_NOISE)  # runs older than --perturb used the defaults
+    min_scale = float(hp.get("perturb_min_scale", 1.0))
     it = iter(loader)
     t_log, n_log = time.perf_counter(), 0
     last = {}
@@ -292,13 +292,11 @@ def train(args) -> dict:
         R_gt, t_gt, g_gt = b["R"].to(device), b["t"].to(device), b["gamma"].to(device)
         lam = lambda_at(step, iters, config.n_refiners, hp["lambda_schedule"])
         restart = None
-        p_gt = float(hp.get("refine_from_gt", 0.0))
         if p_gt > 0 and config.n_refiners > 0:
             gen = torch.Generator().manual_seed(seed * 1_000_003 + step * world + rank)
             mask = torch.rand(imgs.shape[0], generator=gen) < p_gt
-            rot_deg, xy, z = hp.get("perturb") or _PERTURB
             Rp, tp = perturb_poses(R_gt.float(), t_gt.float(), box.float(), K.float(), config.input_size, gen,
-                                   rot_deg=rot_deg, xy=xy, z=z, min_scale=float(hp.get("perturb_min_scale", 1.0)))
+                                   *noise, min_scale=min_scale)
             restart = (Rp, tp, mask.to(device))
         with torch.autocast(device.type, dtype=amp or torch.float32, enabled=amp is not None):
             outp = net(imgs, idx, box, K, restart=restart) if restart is not None else net(imgs, idx, box, K)
@@ -385,7 +383,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--alpha", type=float, default=3.0)
     ap.add_argument("--refine-from-gt", type=float, default=None, metavar="P",
                     help="training only: with probability P per crop the refiner cascade starts from the ground "
-                         "truth perturbed by ~15 deg / 5%% of the crop / 10%% depth (model/train/perturb.py) "
+                         "truth perturbed by --perturb (model/train/perturb.py) "
                          "instead of the coarse pose, so the refiners learn local corrections (default 0; "
                          "can be changed on --resume)")
     ap.add_argument("--perturb", type=float, nargs=3, default=None, metavar=("ROT_DEG", "XY", "Z"),

@@ -15,9 +15,12 @@ import torch
 from crt6d.model import geometry as G
 
 
+DEFAULT_NOISE = (15.0, 0.05, 0.1)  # rotation sigma per axis (deg), crop-centre shift (crop sides), log-depth
+
+
 def perturb_poses(R: torch.Tensor, t: torch.Tensor, box: torch.Tensor, K: torch.Tensor, s: int,
-                  generator: torch.Generator, rot_deg: float = 15.0, xy: float = 0.05, z: float = 0.1,
-                  min_scale: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+                  generator: torch.Generator, rot_deg: float = DEFAULT_NOISE[0], xy: float = DEFAULT_NOISE[1],
+                  z: float = DEFAULT_NOISE[2], min_scale: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
     """R [B,3,3], t [B,3] mm, box [B,3], K [B,3,3] -> perturbed (R [B,3,3], t [B,3]).
 
     ``min_scale`` < 1: each crop's three sigmas are multiplied by one factor drawn log-uniformly from
@@ -26,8 +29,8 @@ def perturb_poses(R: torch.Tensor, t: torch.Tensor, box: torch.Tensor, K: torch.
     dt = R.dtype
     if not 0.0 < min_scale <= 1.0:
         raise ValueError(f"min_scale must be in (0, 1], got {min_scale}")
-    u = torch.rand(B, 1, generator=generator, dtype=torch.float64) if min_scale < 1.0 else torch.ones(B, 1, dtype=torch.float64)
-    scale = torch.exp(math.log(min_scale) * u)  # [B,1]
+    # [B,1]; no draw at min_scale 1, so fixed-sigma runs keep their random stream
+    scale = torch.exp(math.log(min_scale) * torch.rand(B, 1, generator=generator, dtype=torch.float64)) if min_scale < 1.0 else 1.0
 
     def randn(*shape):
         return (torch.randn(*shape, generator=generator, dtype=torch.float64) * scale).to(device=R.device, dtype=dt)
