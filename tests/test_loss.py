@@ -55,6 +55,32 @@ def test_loss_is_l1_in_metres_and_gamma():
     assert abs(float(total) - 0.06) < 1e-6  # one iteration only: its loss is the total
 
 
+def test_cascade_trust_drops_crops_whose_input_pose_is_far():
+    objs = objects()
+    B, T = 2, 4
+    R_gt = torch.eye(3)[None].repeat(B, 1, 1)
+    g = torch.zeros(B, 3)
+    R = R_gt[:, None].repeat(1, T, 1, 1).clone()
+    far = torch.from_numpy(rz(np.pi / 2))  # object 1 (index 0) has no symmetry: 90 degrees is far
+    R[0, 1] = far  # crop 0: refiner 1 leaves it 90 degrees off, refiner 2 keeps it there
+    R[0, 2] = far
+    gamma = g[:, None].repeat(1, T, 1).clone()
+    gamma[1, 2] = torch.tensor([0.0, 0.0, 0.1])  # crop 1: refiner 2 gets the depth wrong (input pose exact)
+    out = PoseOutput(R=R, t=torch.zeros(B, T, 3), gamma=gamma, kp2d=torch.zeros(B, T, 8, 2), R_allo=R)
+    idx = torch.tensor([0, 0])
+    _, plain = PoseLoss(objs)(out, R_gt, g, idx, lam=0.5)
+    _, trusted = PoseLoss(objs, trust=0.1)(out, R_gt, g, idx, lam=0.5)
+    lr_far = float(PoseLoss(objs).rotation_loss(far[None, None], R_gt[:1], idx[:1]))
+    assert lr_far > 0.1 * objs.diameters[0] / 1000  # far beyond the trust radius
+    # coarse and refiner 1 see both crops
+    assert torch.allclose(trusted["L_R"][:2], plain["L_R"][:2]) and float(trusted["L_R"][1]) > 0
+    # refiner 2 (reads refiner 1's pose): crop 0 dropped, the mean is over crop 1 alone
+    assert float(trusted["L_R"][2]) < 1e-7 and abs(float(plain["L_R"][2]) - lr_far / 2) < 1e-6
+    assert abs(float(trusted["L_pos"][2]) - 0.1) < 1e-6 and abs(float(plain["L_pos"][2]) - 0.05) < 1e-6
+    # refiner 3 reads refiner 2's pose: crop 0 still far, dropped
+    assert trusted["trusted"].tolist() == [1.0, 1.0, 0.5, 0.5]
+
+
 def test_lambda_schedule():
     assert lambda_at(0, 100, 3) == 0.0 and lambda_at(19, 100, 3) == 0.0
     assert abs(lambda_at(20, 100, 3) - 2 / 3) < 1e-9

@@ -98,6 +98,27 @@ def test_perturb_sets_the_restart_noise(tiny_data, tmp_path):
 
 
 @pytest.mark.slow
+def test_cascade_trust_turned_on_at_resume(tiny_data, tmp_path):
+    """--cascade-trust is stored in the run, can be switched on at --resume, and the log gains its
+    trusted-fraction columns (earlier rows left blank) without losing a row."""
+    import json
+
+    common = ["--iters", "4", "--batch", "4", "--log-every", "1", "--ckpt-every", "100", "--refine-from-gt", "1",
+              "--perturb", "0", "0", "0"]
+    run = tmp_path / "a"
+    assert train_main(_args(tiny_data, run, *common, "--stop-after", "2")) == 0
+    assert "trusted2" not in _log(run / "log.csv")[0]
+    assert train_main(_args(tiny_data, run, *common, "--resume", "--cascade-trust", "0.1")) == 0
+    rows = _log(run / "log.csv")
+    assert [int(r["step"]) for r in rows] == [1, 2, 3, 4]
+    assert rows[0]["trusted2"] == "" and rows[1]["trusted3"] == ""
+    # restarts from the exact ground truth: refiner 1 leaves every crop close, so all are trusted
+    assert all(float(r[f"trusted{i}"]) == 1.0 for r in rows[2:] for i in (2, 3))
+    hp = json.loads(torch.load(run / "state.pt", weights_only=True)["hparams"])
+    assert hp["cascade_trust"] == 0.1
+
+
+@pytest.mark.slow
 def test_init_from_checkpoint(tiny_data, tmp_path):
     common = ["--iters", "2", "--batch", "4", "--log-every", "1", "--ckpt-every", "100"]
     assert train_main(_args(tiny_data, tmp_path / "a", *common)) == 0

@@ -4,11 +4,12 @@ The paper's recipe: the CRT-6D objective (:mod:`.loss`), Ranger (RAdam + Lookahe
 then cosine annealing from 85% of training, batch 32 by default, no lower backbone LR; bf16 autocast
 where the hardware supports it (CPUs with AVX512-BF16/AMX, CUDA GPUs with bf16), channels_last.
 
-Three options leave the paper's recipe, for from-scratch training on a small budget (README):
+Four options leave the paper's recipe, for from-scratch training on a small budget (README):
 ``--optim adamw`` (AdamW without weight decay instead of Ranger), ``--aux W`` (a training-only dense
 auxiliary loss on the backbone, :mod:`.aux`; uses depth and visible masks where the data has them) and
 ``--refine-from-gt P`` (part of the refiner cascades start from perturbed ground truth,
-:mod:`.perturb`). All are off by default.
+:mod:`.perturb`); ``--cascade-trust TAU`` trains the later refiners only on crops one local
+correction can still save (:mod:`.loss`). All are off by default.
 
 Run folder ``--out RUN``: ``state.pt`` (weights, optimiser incl. Lookahead slow weights, scheduler,
 step, RNG, config, object set; read back with ``weights_only=True``), ``model.safetensors`` (the
@@ -154,10 +155,10 @@ def train(args) -> dict:
               "min_visib": args.min_visib, "augment": not args.no_augment, "optim": args.optim,
               "aux": args.aux, "refine_from_gt": args.refine_from_gt or 0.0, "reinit": args.reinit,
               "freeze": args.freeze, "perturb": list(args.perturb or DEFAULT_NOISE),
-              "perturb_min_scale": args.perturb_min_scale or 1.0}
+              "perturb_min_scale": args.perturb_min_scale or 1.0, "cascade_trust": args.cascade_trust or 0.0}
     if state is not None:  # training-only options that may change on resume
         for key, value in (("refine_from_gt", args.refine_from_gt), ("perturb", args.perturb),
-                           ("perturb_min_scale", args.perturb_min_scale)):
+                           ("perturb_min_scale", args.perturb_min_scale), ("cascade_trust", args.cascade_trust)):
             if value is not None:
                 hp[key] = list(value) if isinstance(value, (list, tuple)) else value
     iters, batch, seed = hp["iters"], hp["batch"], hp["seed"]
@@ -181,7 +182,8 @@ def train(args) -> dict:
     if frozen and not any(p.requires_grad for p in model.parameters()):
         raise SystemExit(f"crt6d train: --freeze {' '.join(frozen)} leaves nothing to train")
     model = model.to(device).to(memory_format=torch.channels_last)
-    loss_fn = PoseLoss(objects, alpha=hp["alpha"]).to(device)
+    trust = float(hp.get("cascade_trust", 0.0))
+    loss_fn = PoseLoss(objects, alpha=hp["alpha"], trust=trust).to(device)
     aux_w = float(hp.get("aux", 0.0))
     aux_head = aux_loss = None
     aux_stride = 0
@@ -248,10 +250,19 @@ def train(args) -> dict:
     n_t = config.n_refiners + 1
     fields = (["step", "lr", "lambda", "loss", "crops_per_s"] + [f"L{i}" for i in range(n_t)]
               + [f"re{i}_deg" for i in range(n_t)] + [f"te{i}_mm" for i in range(n_t)]
-              + (["aux_mask", "aux_xyz"] if aux_w > 0 else []))
+              + (["aux_mask", "aux_xyz"] if aux_w > 0 else [])
+              + ([f"trusted{i}" for i in range(2, n_t)] if trust > 0 else []))
     if rank == 0 and (state is None or not log_path.exists()):
         with open(log_path, "w", newline="") as f:
             csv.writer(f).writerow(fields)
+    elif rank == 0:  # resumed with other logged columns (e.g. --cascade-trust turned on): re-head the log
+        with open(log_path, newline="") as f:
+            old_rows = list(csv.DictReader(f))
+        if old_rows and list(old_rows[0]) != fields:
+            with open(log_path, "w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore", restval="")
+                w.writeheader()
+                w.writerows(old_rows)
 
     def save(final: bool = False) -> None:
         if rank != 0:
@@ -333,6 +344,8 @@ def train(args) -> dict:
             row.update({f"te{i}_mm": float(te[i]) for i in range(n_t)})
             if aux_head is not None:
                 row.update({k: float(parts[k]) for k in ("aux_mask", "aux_xyz")})
+            if trust > 0:
+                row.update({f"trusted{i}": float(parts["trusted"][i]) for i in range(2, n_t)})
             last = row
             t_log, n_log = time.perf_counter(), 0
             if rank == 0:
@@ -392,6 +405,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--perturb-min-scale", type=float, default=None, metavar="F",
                     help="each restart's --perturb sigmas times a factor drawn log-uniformly from [F, 1] "
                          "(default 1: fixed sigmas; can be changed on --resume)")
+    ap.add_argument("--cascade-trust", type=float, default=None, metavar="TAU",
+                    help="train refiners 2..N only on crops whose input pose is within TAU x diameter in "
+                         "rotation (symmetric-aware mean point distance; loss.py); default 0 = every crop; "
+                         "can be changed on --resume")
     ap.add_argument("--aux", type=float, default=0.0,
                     help="weight of the training-only dense auxiliary loss (visible mask + model coordinates "
                          "from depth, model/train/aux.py); 0 = the paper's objective alone")

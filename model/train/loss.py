@@ -11,6 +11,13 @@ lambda schedule (``lambda_schedule``): ``"paper"`` (default) is the literal text
 first 20% of iterations, then (N-1)/N. ``"coarse_first"`` reads the stated reason the other way round
 (lambda = 1 for the first 20%: train the coarse head alone first), then (N-1)/N. ``"constant"``: always
 (N-1)/N.
+
+``trust`` (``crt6d train --cascade-trust TAU``, default 0 = off): refiners 2..N are trained only on the
+crops whose *input* pose (the previous refiner's output) is already close in rotation, i.e. its
+symmetric-aware mean point distance ``L_R`` is below ``TAU`` x the object's diameter; their loss is the
+mean over those crops. Crops that one local correction cannot save (a flipped or 90-degree-off pose
+after refiner 1) then no longer pull the later refiners towards doing nothing. The coarse head and
+refiner 1 always see every crop.
 """
 
 from __future__ import annotations
@@ -38,9 +45,12 @@ def lambda_at(step: int, total: int, n_refiners: int, schedule: str = "paper", w
 class PoseLoss(torch.nn.Module):
     """Holds per-object model points (m) and padded symmetry transforms as buffers."""
 
-    def __init__(self, objects: ObjectSet, alpha: float = 3.0, n_points: int = 500) -> None:
+    def __init__(self, objects: ObjectSet, alpha: float = 3.0, n_points: int = 500, trust: float = 0.0) -> None:
         super().__init__()
+        if trust < 0:
+            raise ValueError(f"trust must be >= 0 (0 = off), got {trust}")
         self.alpha = alpha
+        self.trust = float(trust)
         pts = torch.from_numpy(objects.model_points[:, :n_points]).float() / 1000.0  # [N,M,3] m
         s_max = max(len(s) for s in objects.symmetries)
         sym = torch.eye(4).repeat(len(objects), s_max, 1, 1)
@@ -50,6 +60,7 @@ class PoseLoss(torch.nn.Module):
         sym[..., :3, 3] /= 1000.0
         self.register_buffer("points", pts)
         self.register_buffer("sym", sym)
+        self.register_buffer("diameters", torch.from_numpy(objects.diameters).float() / 1000.0)  # [N] m
 
     def rotation_loss(self, R: torch.Tensor, R_gt: torch.Tensor, obj_idx: torch.Tensor) -> torch.Tensor:
         """R [B,T,3,3], R_gt [B,3,3] -> [B,T] symmetric-aware mean L1 point distance (m)."""
@@ -64,11 +75,19 @@ class PoseLoss(torch.nn.Module):
     def forward(self, out: PoseOutput, R_gt: torch.Tensor, gamma_gt: torch.Tensor, obj_idx: torch.Tensor,
                 lam: float) -> tuple[torch.Tensor, dict]:
         """Total loss (scalar) and per-iteration parts {"L_R": [T], "L_pos": [T], "L": [T]}."""
-        lr = self.rotation_loss(out.R.float(), R_gt.float(), obj_idx).mean(0)  # [T]
-        lp = (out.gamma.float() - gamma_gt.float()[:, None]).abs().sum(-1).mean(0)  # [T]
+        lr_b = self.rotation_loss(out.R.float(), R_gt.float(), obj_idx)  # [B,T]
+        lp_b = (out.gamma.float() - gamma_gt.float()[:, None]).abs().sum(-1)  # [B,T]
+        weight = torch.ones_like(lr_b)
+        if self.trust > 0 and lr_b.shape[1] > 2:  # refiner i >= 2 reads the pose of iteration i-1
+            close = (lr_b[:, 1:-1].detach() < self.trust * self.diameters[obj_idx][:, None]).float()  # [B,T-2]
+            weight = torch.cat([weight[:, :2], close], 1)
+        n = weight.sum(0).clamp_min(1.0)  # [T]
+        lr = (weight * lr_b).sum(0) / n  # [T]
+        lp = (weight * lp_b).sum(0) / n  # [T]
         per = self.alpha * lr + lp
         if per.shape[0] == 1:
             total = per[0]
         else:
             total = lam * per[0] + (1 - lam) * per[1:].sum()
-        return total, {"L_R": lr.detach(), "L_pos": lp.detach(), "L": per.detach()}
+        return total, {"L_R": lr.detach(), "L_pos": lp.detach(), "L": per.detach(),
+                       "trusted": weight.mean(0).detach()}
