@@ -257,8 +257,10 @@ def train(args) -> dict:
             csv.writer(f).writerow(fields)
     elif rank == 0:  # resumed with other logged columns (e.g. --cascade-trust turned on): re-head the log
         with open(log_path, newline="") as f:
-            old_rows = list(csv.DictReader(f))
-        if old_rows and list(old_rows[0]) != fields:
+            header = next(csv.reader(f), [])
+        if header != fields:
+            with open(log_path, newline="") as f:
+                old_rows = list(csv.DictReader(f))
             with open(log_path, "w", newline="") as f:
                 w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore", restval="")
                 w.writeheader()

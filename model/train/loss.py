@@ -74,7 +74,8 @@ class PoseLoss(torch.nn.Module):
 
     def forward(self, out: PoseOutput, R_gt: torch.Tensor, gamma_gt: torch.Tensor, obj_idx: torch.Tensor,
                 lam: float) -> tuple[torch.Tensor, dict]:
-        """Total loss (scalar) and per-iteration parts {"L_R": [T], "L_pos": [T], "L": [T]}."""
+        """Total loss (scalar) and per-iteration parts {"L_R": [T], "L_pos": [T], "L": [T], "trusted": [T]}
+        ("trusted": the fraction of crops each iteration's loss is averaged over; all 1 unless ``trust``)."""
         lr_b = self.rotation_loss(out.R.float(), R_gt.float(), obj_idx)  # [B,T]
         lp_b = (out.gamma.float() - gamma_gt.float()[:, None]).abs().sum(-1)  # [B,T]
         weight = torch.ones_like(lr_b)
