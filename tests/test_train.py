@@ -81,6 +81,22 @@ def test_resume_reproduces_uninterrupted(tiny_data, tmp_path, optim, aux, restar
 
 
 @pytest.mark.slow
+def test_resume_without_iters_keeps_the_runs_schedule(tiny_data, tmp_path):
+    """A plain --resume finishes the run's own --iters (it once fell back to the default 20000, so the
+    lr never annealed); a new --iters still stretches it."""
+    import json
+
+    common = ["--batch", "4", "--log-every", "1", "--ckpt-every", "100"]
+    run = tmp_path / "a"
+    assert train_main(_args(tiny_data, run, "--iters", "4", *common, "--stop-after", "2")) == 0
+    assert train_main(_args(tiny_data, run, *common, "--resume", "--stop-after", "6")) == 0
+    assert [int(r["step"]) for r in _log(run / "log.csv")] == [1, 2, 3, 4]
+    assert json.loads(torch.load(run / "state.pt", weights_only=True)["hparams"])["iters"] == 4
+    assert train_main(_args(tiny_data, run, *common, "--resume", "--iters", "5")) == 0
+    assert [int(r["step"]) for r in _log(run / "log.csv")] == [1, 2, 3, 4, 5]
+
+
+@pytest.mark.slow
 def test_perturb_sets_the_restart_noise(tiny_data, tmp_path):
     """--refine-from-gt 1: the refiners (near the identity at initialisation) start from the ground truth
     perturbed by --perturb, so the logged rotation error after refiner 1 follows the noise."""

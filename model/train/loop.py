@@ -35,6 +35,8 @@ import sys
 import time
 from pathlib import Path
 
+DEFAULT_ITERS = 20000  # --iters of a new run
+
 
 def _amp_dtype(choice: str, device):
     import torch
@@ -149,7 +151,7 @@ def train(args) -> dict:
         config = get_preset(args.preset, **overrides)
         objects = build_objects(args.models or _find_models(args.data), config.n_keypoints)
     if state is None:
-        hp = {"iters": args.iters, "init": args.init, "batch": args.batch, "lr": args.lr, "seed": args.seed,
+        hp = {"iters": args.iters or DEFAULT_ITERS, "init": args.init, "batch": args.batch, "lr": args.lr, "seed": args.seed,
               "lambda_schedule": args.lambda_schedule, "alpha": args.alpha, "data": args.data,
               "data_weights": args.data_weights, "amp": args.amp, "preset": args.preset,
               "min_visib": args.min_visib, "augment": not args.no_augment, "optim": args.optim,
@@ -162,7 +164,7 @@ def train(args) -> dict:
             if value is not None:
                 hp[key] = list(value) if isinstance(value, (list, tuple)) else value
     iters, batch, seed = hp["iters"], hp["batch"], hp["seed"]
-    if args.iters and state is not None and args.iters != iters:
+    if args.iters is not None and state is not None and args.iters != iters:
         hp["iters"] = iters = args.iters  # allow extending a run (the schedule stretches)
 
     torch.manual_seed(seed)
@@ -389,7 +391,9 @@ def main(argv: list[str] | None = None) -> int:
                          "their BatchNorm statistics)")
     ap.add_argument("--override", default=None, help="JSON of ModelConfig field overrides (also applies on top of --init's config)")
     ap.add_argument("--out", required=True, help="run folder")
-    ap.add_argument("--iters", type=int, default=20000)
+    ap.add_argument("--iters", type=int, default=None,
+                    help="total training steps (default 20000); on --resume, a new total stretches the schedule, "
+                         "and leaving it out keeps the run's own")
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--lr", type=float, default=1e-4)
     ap.add_argument("--optim", default="ranger", choices=["ranger", "adamw"],
