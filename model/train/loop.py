@@ -16,7 +16,8 @@ step, RNG, config, object set; read back with ``weights_only=True``), ``model.sa
 servable checkpoint, refreshed at every checkpoint), ``log.csv`` (one row per logged step) and
 ``config.json``. ``--resume`` continues exactly: the sample stream is a pure function of (seed,
 position) and the position is saved, so an interrupted run and an uninterrupted one see the same
-batches and reach the same weights.
+batches and reach the same weights. A resume keeps the run's ``--iters`` unless given a new total,
+which stretches the lr schedule.
 
 Multi-GPU / multi-node: launch the same command with ``torchrun --nproc-per-node G [--nnodes ...]``;
 each rank takes every WORLD_SIZE-th sample of the one global stream (batch is per rank) and gradients
