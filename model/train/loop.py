@@ -152,7 +152,8 @@ def train(args) -> dict:
         config = get_preset(args.preset, **overrides)
         objects = build_objects(args.models or _find_models(args.data), config.n_keypoints)
     if state is None:
-        hp = {"iters": args.iters or DEFAULT_ITERS, "init": args.init, "batch": args.batch, "lr": args.lr, "seed": args.seed,
+        hp = {"iters": DEFAULT_ITERS if args.iters is None else args.iters, "init": args.init, "batch": args.batch,
+              "lr": args.lr, "seed": args.seed,
               "lambda_schedule": args.lambda_schedule, "alpha": args.alpha, "data": args.data,
               "data_weights": args.data_weights, "amp": args.amp, "preset": args.preset,
               "min_visib": args.min_visib, "augment": not args.no_augment, "optim": args.optim,
