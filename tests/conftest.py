@@ -1,3 +1,4 @@
+import importlib.util
 import os
 from pathlib import Path
 
@@ -19,3 +20,14 @@ def lmo_dir() -> Path:
     if not (SHARED_LMO / "models" / "models_info.json").exists():
         pytest.skip(f"LM-O data not found at {SHARED_LMO}")
     return SHARED_LMO
+
+
+@pytest.fixture
+def script():
+    """Import a file of scripts/ as a module: ``script("plot_train_log").main([...])``."""
+    def load(name: str):
+        spec = importlib.util.spec_from_file_location(name, REPO / "scripts" / f"{name}.py")
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        return mod
+    return load

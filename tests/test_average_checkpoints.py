@@ -1,27 +1,14 @@
 """scripts/average_checkpoints.py: the uniform average of checkpoints, checked tensor by tensor."""
 
-import importlib.util
-from pathlib import Path
-
-import pytest
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
 
-
-def _load():
-    spec = importlib.util.spec_from_file_location("average_checkpoints", REPO / "scripts" / "average_checkpoints.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_average_is_the_mean_of_every_weight(tmp_path, capsys):
+def test_average_is_the_mean_of_every_weight(script, tmp_path, capsys):
     from crt6d.model.checkpoint import load_checkpoint, make_random_checkpoint
 
     paths = [make_random_checkpoint(tmp_path / f"c{i}.safetensors", preset="tiny", seed=i) for i in range(3)]
     out = tmp_path / "avg.safetensors"
-    assert _load().main([str(p) for p in paths] + ["--out", str(out)]) == 0
+    assert script("average_checkpoints").main([str(p) for p in paths] + ["--out", str(out)]) == 0
     states = [load_checkpoint(p).model.state_dict() for p in paths]
     avg = load_checkpoint(out)
     assert avg.meta["averaged_from"] == [str(p) for p in paths]
@@ -34,11 +21,11 @@ def test_average_is_the_mean_of_every_weight(tmp_path, capsys):
     assert checked > 10  # the seeds gave different weights, so the mean was really taken
 
 
-def test_average_refuses_a_different_model(tmp_path, capsys):
+def test_average_refuses_a_different_model(script, tmp_path, capsys):
     from crt6d.model.checkpoint import make_random_checkpoint
 
     a = make_random_checkpoint(tmp_path / "a.safetensors", preset="tiny")
     b = make_random_checkpoint(tmp_path / "b.safetensors", preset="tiny", n_refiners=2)
-    assert _load().main([str(a), str(b), "--out", str(tmp_path / "x.safetensors")]) == 2
+    assert script("average_checkpoints").main([str(a), str(b), "--out", str(tmp_path / "x.safetensors")]) == 2
     assert "config differs" in capsys.readouterr().err
     assert not (tmp_path / "x.safetensors").exists()

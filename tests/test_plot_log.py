@@ -1,23 +1,12 @@
 """scripts/plot_train_log.py: reads a resumed run's log (later rows win) and writes a picture."""
 
 import csv
-import importlib.util
-from pathlib import Path
 
 import cv2
 
-REPO = Path(__file__).resolve().parents[1]
 
-
-def _load():
-    spec = importlib.util.spec_from_file_location("plot_train_log", REPO / "scripts" / "plot_train_log.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_plot_dedups_resumed_rows_and_writes_png(tmp_path):
-    mod = _load()
+def test_plot_dedups_resumed_rows_and_writes_png(script, tmp_path):
+    mod = script("plot_train_log")
     log = tmp_path / "log.csv"
     fields = ["step", "loss", "re0_deg", "re1_deg", "te0_mm", "te1_mm"]
     rows = [[s, 1.0, 100 - s, 90 - s, 200 - s, 150 - s] for s in (10, 20, 30)]
