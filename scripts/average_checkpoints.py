@@ -25,8 +25,8 @@ def average(paths: list[str | Path]):
         raise ValueError("no checkpoints to average")
     first = load_checkpoint(paths[0])
     ref_cfg, ref_obj = first.config.model_dump(), first.objects.obj_ids
-    acc = {k: v.double().clone() if v.is_floating_point() else v
-           for k, v in first.model.state_dict().items()}
+    ref = first.model.state_dict()
+    acc = {k: v.double().clone() if v.is_floating_point() else v for k, v in ref.items()}
     bn_diff = 0.0
     for p in paths[1:]:
         other = load_checkpoint(p)
@@ -38,7 +38,7 @@ def average(paths: list[str | Path]):
             if not v.is_floating_point():
                 continue
             if k.endswith(("running_mean", "running_var")):
-                bn_diff = max(bn_diff, float((v.double() - first.model.state_dict()[k].double()).abs().max()))
+                bn_diff = max(bn_diff, float((v.double() - ref[k].double()).abs().max()))
             acc[k] += v.double()
     n = len(paths)
     state = {k: (v / n).float() if v.is_floating_point() else v for k, v in acc.items()}

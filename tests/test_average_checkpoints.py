@@ -3,7 +3,7 @@
 import torch
 
 
-def test_average_is_the_mean_of_every_weight(script, tmp_path, capsys):
+def test_average_is_the_mean_of_every_weight(script, tmp_path):
     from crt6d.model.checkpoint import load_checkpoint, make_random_checkpoint
 
     paths = [make_random_checkpoint(tmp_path / f"c{i}.safetensors", preset="tiny", seed=i) for i in range(3)]
