@@ -9,13 +9,12 @@ from crt6d.model.checkpoint import default_checkpoint_path, load_checkpoint, rea
 LMO_IDS = [1, 5, 6, 8, 9, 10, 11, 12]
 # Floors on 6 fresh LM-O renders (seed 424242, GT boxes), final iteration, from measurements (README,
 # "Training and evaluation"). Measured: session 9's bundled model AUC of ADD(-S) 45.8% (iterations 0..3:
-# 42.2 / 45.8 / 45.8 / 45.8), ADD(-S)@0.1d 18.75% (6 of 32 targets); session 8's 44.4% / 21.9% (7 of
-# 32); session 7's 40.2% / 15.6%; session
-# 6's 31.2% / 9.4%; session 5's 32.3% / 6.25%; session 4's 25.8% / 6.25%; session 3's 26.2% / 0.0%;
-# session 2's 23.9% / 0.0%; a random-weight model on the same renders: AUC 10.8%, ADD(-S)@0.1d 3.1%
-# (1 target). The floors sit between random and the bundled model with room for a few targets of
-# numeric noise: the AUC must beat random by almost 3x, ADD(-S)@0.1d must count at least 4 targets
-# (random gets 1, the bundled model 6); raise both when the model improves.
+# 42.2 / 45.8 / 45.8 / 45.8), ADD(-S)@0.1d 18.75% (6 of 32 targets); session 8's 44.4% / 21.9% (7 of 32);
+# session 7's 40.2% / 15.6%; session 6's 31.2% / 9.4%; session 5's 32.3% / 6.25%; session 4's 25.8% /
+# 6.25%; session 3's 26.2% / 0.0%; session 2's 23.9% / 0.0%; a random-weight model on the same renders:
+# AUC 10.8%, ADD(-S)@0.1d 3.1% (1 target). The floors sit between random and the bundled model with room
+# for a few targets of numeric noise: the AUC must beat random by almost 3x, ADD(-S)@0.1d must count at
+# least 4 targets (random gets 1, the bundled model 6); raise both when the model improves.
 AUC_FLOOR = 30.0
 ADD_S_FLOOR = 12.0
 
