@@ -241,6 +241,74 @@ def test_renderer_pixel_centres_exact():
         ren.release()
 
 
+def _square_scene(ren, K, T):
+    from crt6d.model.data.mesh import Mesh
+    from crt6d.model.data.render import DrawItem, Lighting
+
+    h = 61.0
+    v = np.array([[-h, -h, 0], [h, -h, 0], [h, h, 0], [-h, h, 0]], np.float32)
+    ren.add_mesh("q", Mesh(v, np.array([[0, 1, 2], [0, 2, 3]]), None, None))
+    return ren.render([DrawItem("q", T, 3)], K, Lighting()), ren.render_masks([DrawItem("q", T, 3)], K)[0]
+
+
+def test_renderer_independent_of_other_gl_contexts():
+    """A renderer keeps drawing its own scene after other GL contexts were created and released in
+    the process (another renderer, an EGL probe): each operation makes its own context current."""
+    _egl_or_skip()
+    import moderngl
+
+    from crt6d.model.data.render import DrawItem, Lighting, Renderer
+
+    K = np.array([[100.0, 0, 30.3], [0, 110.0, 20.6], [0, 0, 1]])
+    T = np.eye(4)
+    T[2, 3] = 500.0
+    u, vv = np.arange(64)[None, :], np.arange(48)[:, None]
+    expect = (np.abs(u - 30.3) < 12.2) & (np.abs(vv - 20.6) < 13.42)
+    a = Renderer(64, 48)
+    b = Renderer(80, 60)
+    try:
+        _square_scene(a, K, T)
+        out_b, _ = _square_scene(b, K, T)          # b's context was made current last
+        moderngl.create_standalone_context(backend="egl").release()   # leaves a dead context current
+        for _ in range(2):
+            out = a.render([DrawItem("q", T, 3)], K, Lighting())
+            mask = a.render_masks([DrawItem("q", T, 3)], K)[0]
+            np.testing.assert_array_equal(out.inst == 3, expect)
+            np.testing.assert_array_equal(mask.mask, expect)
+            np.testing.assert_allclose(out.depth[expect], 500.0, atol=1e-3)
+            assert np.all(out.depth[~expect] == 0)
+            again = b.render([DrawItem("q", T, 3)], K, Lighting())
+            np.testing.assert_array_equal(again.inst, out_b.inst)
+            np.testing.assert_array_equal(again.depth, out_b.depth)
+    finally:
+        a.release()
+        b.release()
+
+
+def test_labels_after_other_work_in_process(tmp_path):
+    """The sequence that once corrupted labels: an in-process render (cached renderer), training
+    samples read from it (torch, OpenCV), a standalone EGL probe created and released, then a second
+    in-process render reusing the cached renderer. The second set's labels pass the independent
+    checks (ray casting, projected vertices, mask counts)."""
+    _egl_or_skip()
+    from crt6d.model.data.bop import BopDataset
+    from crt6d.model.data.dataset import SampleConfig, TrainSamples
+    from crt6d.model.objects import procedural_object_set
+
+    first = tmp_path / "first"
+    assert main(["--models", "procedural", "--out", str(first), "--scenes", "1", "--images-per-scene", "2",
+                 "--seed", "11", "--width", "320", "--height", "240", "--workers", "1", "--no-progress"]) == 0
+    samples = TrainSamples(BopDataset(first), procedural_object_set(n_keypoints=8), SampleConfig(input_size=64),
+                           seed=1)
+    assert samples[0]["image"].shape[-1] == 64
+    _egl_or_skip()  # creates and releases another context
+    second = tmp_path / "second"
+    cfg = SynthConfig(out=str(second), scenes=1, images_per_scene=2, seed=7, camera=Camera().resized(320, 240))
+    generate(cfg, workers=1, progress=False)
+    stats = _check_dataset(second)
+    assert stats["visible"] >= 3 and stats["vertices"] > 500
+
+
 def _lmo_models():
     for p in _LMO_MODELS:
         if (p / "models_info.json").is_file():

@@ -23,6 +23,7 @@ gain/bias, optional texture (planes) multiplied into the vertex colour.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Sequence
 
 import numpy as np
@@ -183,6 +184,27 @@ def _preload_triton() -> None:
     except Exception:  # pragma: no cover - a broken triton is not our concern here
         pass
 
+def _current(method):
+    """Run a Renderer method with the renderer's own GL context current.
+
+    moderngl issues GL calls on whatever context the thread has current; it does not switch to the
+    context that owns the objects. Creating any other standalone context (another Renderer, an EGL
+    probe) makes that one current, and releasing it leaves a destroyed context current, so a cached
+    Renderer would then draw into and read from a context that does not hold its buffers: garbage
+    masks and depth, different on every processor. Making ``self.ctx`` current before each
+    operation removes that dependence on what ran before. Only the entering half of moderngl's
+    ``with ctx`` is used: its exit does not restore the previous context (nested exits leave no
+    context current), and the renderer's context is current after construction anyway.
+    """
+
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        self.ctx.__enter__()  # make current (idempotent; no matching exit, see above)
+        return method(self, *args, **kwargs)
+
+    return wrapper
+
+
 @dataclasses.dataclass
 class DrawItem:
     """One object to draw: mesh key, model->camera pose [4,4] (mm), instance id (0 = not labelled)."""
@@ -278,6 +300,7 @@ class Renderer:
 
     # -- resources -------------------------------------------------------------------------------
 
+    @_current
     def add_mesh(self, key: str, mesh: Mesh, uv: np.ndarray | None = None) -> None:
         """Upload ``mesh`` (colours default to mid grey; missing normals are computed)."""
         self.remove_mesh(key)
@@ -296,6 +319,7 @@ class Renderer:
         self._meshes[key] = (vbo, ibo, vao, mvao)
         self._vertices[key] = v
 
+    @_current
     def remove_mesh(self, key: str) -> None:
         res = self._meshes.pop(key, None)
         self._vertices.pop(key, None)
@@ -303,6 +327,7 @@ class Renderer:
             for r in reversed(res):
                 r.release()
 
+    @_current
     def add_texture(self, key: str, image: np.ndarray) -> None:
         """Upload an HxWx3 uint8 texture (row 0 = v 0); repeat wrap, mipmapped."""
         self.remove_texture(key)
@@ -312,6 +337,7 @@ class Renderer:
         tex.repeat_x = tex.repeat_y = True
         self._textures[key] = tex
 
+    @_current
     def remove_texture(self, key: str) -> None:
         tex = self._textures.pop(key, None)
         if tex is not None:
@@ -337,6 +363,7 @@ class Renderer:
     def _gl_matrix(m: np.ndarray) -> bytes:
         return np.ascontiguousarray(np.asarray(m, np.float32).T).tobytes()  # column-major
 
+    @_current
     def render(self, items: Sequence[DrawItem], K: np.ndarray, lighting: Lighting,
                background: str | None = None, background_gain=(1.0, 1.0, 1.0)) -> RenderOutput:
         """Render ``items`` with intrinsics ``K`` (image size of the renderer) over a background
@@ -434,6 +461,7 @@ class Renderer:
                 self._meshes[it.key][3].render()
         return V
 
+    @_current
     def render_masks(self, items: Sequence[DrawItem], K: np.ndarray) -> list[MaskOutput]:
         """Full silhouette of every item rendered alone at the output resolution (exact, no AA)."""
         ctx = self.ctx
