@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from crt6d.model import geometry as G
-from crt6d.model.backbone import Backbone
+from crt6d.model.backbone import build_backbone
 from crt6d.model.config import ModelConfig
 from crt6d.model.objects import ObjectSet
 from crt6d.model.refiner import OSKFPT
@@ -71,7 +71,7 @@ class CoarseHead(nn.Module):
 
 
 class CRT6D(nn.Module):
-    def __init__(self, *, backbone: Backbone, coarse: CoarseHead, refiners: list[OSKFPT], keypoints: torch.Tensor,
+    def __init__(self, *, backbone: nn.Module, coarse: CoarseHead, refiners: list[OSKFPT], keypoints: torch.Tensor,
                  diameters: torch.Tensor, input_size: int, d_model: int, detach_pose: bool = True) -> None:
         super().__init__()
         self.backbone = backbone
@@ -183,7 +183,7 @@ def build_model(config: ModelConfig, objects: ObjectSet) -> CRT6D:
         raise ValueError(f"object set has {objects.keypoints.shape[1]} keypoints per object, "
                          f"config wants {config.n_keypoints}")
     s = config.input_size
-    backbone = Backbone(config.backbone, config.d_model, config.n_levels, config.pretrained_backbone)
+    backbone = build_backbone(config.backbone, config.d_model, config.n_levels, config.pretrained_backbone)
     grid = s // 16 if config.n_levels >= 2 else s // 32
     coarse = CoarseHead(config.d_model, config.coarse_channels, grid, config.coarse_hidden, len(objects))
     refiners = [OSKFPT(config.d_model, config.ffn_dim, config.n_heads, config.n_levels, config.n_points, config.dropout,

@@ -108,6 +108,7 @@ def train(args) -> dict:
     from crt6d.model.data.bop import BopDataset
     from crt6d.model.data.dataset import EpochSampler, SampleConfig, TrainSamples, _worker_init
     from crt6d.model.network import build_model
+    from crt6d.model.backbone import backbone_stage_prefixes
     from crt6d.model.objects import ObjectSet
     from crt6d.model.train.loss import PoseLoss, lambda_at
     from crt6d.model.train.perturb import DEFAULT_NOISE, perturb_poses
@@ -158,7 +159,7 @@ def train(args) -> dict:
               "data_weights": args.data_weights, "amp": args.amp, "preset": args.preset,
               "min_visib": args.min_visib, "augment": not args.no_augment, "optim": args.optim,
               "aux": args.aux, "refine_from_gt": args.refine_from_gt or 0.0, "reinit": args.reinit,
-              "freeze": args.freeze, "perturb": list(args.perturb or DEFAULT_NOISE),
+              "freeze": args.freeze, "freeze_backbone_stages": args.freeze_backbone_stages, "perturb": list(args.perturb or DEFAULT_NOISE),
               "perturb_min_scale": args.perturb_min_scale or 1.0, "cascade_trust": args.cascade_trust or 0.0}
     if state is not None:  # training-only options that may change on resume
         for key, value in (("refine_from_gt", args.refine_from_gt), ("perturb", args.perturb),
@@ -179,7 +180,7 @@ def train(args) -> dict:
         if unexpected or sorted(missing) != sorted(wanted):
             raise SystemExit(f"crt6d train: --init {args.init} does not fit the model: missing "
                              f"{sorted(set(missing) - set(wanted))[:5]}, unexpected {unexpected[:5]}")
-    frozen = tuple(hp.get("freeze") or ())
+    frozen = tuple(hp.get("freeze") or ()) + backbone_stage_prefixes(config.backbone, int(hp.get("freeze_backbone_stages") or 0))
     for name, p in model.named_parameters():
         if name.startswith(frozen):
             p.requires_grad_(False)
@@ -292,7 +293,7 @@ def train(args) -> dict:
         bar = None
     train_net.train()
     for name, module in model.named_modules():  # frozen parts keep their BatchNorm statistics
-        if name.startswith(frozen):
+        if (name + ".").startswith(frozen):
             module.eval()
     p_gt = float(hp.get("refine_from_gt", 0.0))
     noise = tuple(hp.get("perturb") or DEFAULT_NOISE)  # runs older than --perturb used the defaults
@@ -391,6 +392,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="do not train the parameters whose names start with these prefixes (e.g. backbone "
                          "coarse: train only the refiner cascade on an existing model; frozen modules also keep "
                          "their BatchNorm statistics)")
+    ap.add_argument("--freeze-backbone-stages", type=int, default=0, metavar="N",
+                    help="do not train the backbone's stem and its first N stages (ResNet: of 4 layers, "
+                         "efficientnet_lite0: of 7 blocks); their BatchNorm statistics stay as loaded")
     ap.add_argument("--override", default=None, help="JSON of ModelConfig field overrides (also applies on top of --init's config)")
     ap.add_argument("--out", required=True, help="run folder")
     ap.add_argument("--iters", type=int, default=None,
