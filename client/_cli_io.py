@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -111,6 +112,8 @@ def add_connection_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--cert", metavar="PEM", help="client certificate (mutual TLS)")
     g.add_argument("--key", metavar="PEM", help="client private key (mutual TLS)")
     g.add_argument("--insecure", action="store_true", help="REST only: do not verify the server certificate")
+    g.add_argument("--token", default=None,
+                   help="bearer token for a server started with --auth-token-file (default: $CRT6D_TOKEN)")
 
 
 def client_kwargs(args: argparse.Namespace) -> dict[str, Any]:
@@ -124,4 +127,5 @@ def client_kwargs(args: argparse.Namespace) -> dict[str, Any]:
         "timeout": Timeout(request=args.timeout),
         "retry": RetryPolicy(max_attempts=max(1, args.retries)),
         "tls": tls,
+        "token": getattr(args, "token", None) or os.environ.get("CRT6D_TOKEN") or None,
     }

@@ -245,13 +245,17 @@ def _deadline_ms(remaining: float | None) -> int | None:
 
 
 class _GrpcBase:
-    def __init__(self, server: str, timeout, retry: RetryPolicy, tls: TLSConfig | None, metadata) -> None:
+    def __init__(self, server: str, timeout, retry: RetryPolicy, tls: TLSConfig | None, metadata, token=None) -> None:
         self.target, secure = parse_target(server)
         self.secure = secure or tls is not None
         self.timeout = Timeout.coerce(timeout)
         self.retry = retry
         self.tls = tls
         self.metadata = tuple((k.lower(), v) for k, v in (metadata or {}).items())
+        if token:
+            self.metadata = tuple(m for m in self.metadata if m[0] != "authorization") + (
+                ("authorization", f"Bearer {token}"),
+            )
 
     def _credentials(self) -> grpc.ChannelCredentials:
         return (self.tls or TLSConfig()).grpc_credentials()
@@ -266,7 +270,7 @@ class GrpcClient(_GrpcBase):
                 print(r.frame_id, r.latency_ms, r.response.poses if r.ok else r.error)
 
     ``server`` is ``host:port`` or ``grpc://host:port`` (plaintext) or ``grpcs://host:port`` (TLS; also
-    implied by ``tls=``).
+    implied by ``tls=``). ``token`` is sent as ``authorization: Bearer <token>`` metadata.
     """
 
     def __init__(
@@ -278,9 +282,10 @@ class GrpcClient(_GrpcBase):
         tls: TLSConfig | None = None,
         metadata: Mapping[str, str] | None = None,
         channel_options: Sequence[tuple[str, object]] = (),
+        token: str | None = None,
         sleep=time.sleep,
     ) -> None:
-        super().__init__(server, timeout, retry, tls, metadata)
+        super().__init__(server, timeout, retry, tls, metadata, token)
         args = _channel_args(tls, channel_options)
         if self.secure:
             self._channel = grpc.secure_channel(self.target, self._credentials(), options=args)
@@ -375,9 +380,10 @@ class AsyncGrpcClient(_GrpcBase):
         tls: TLSConfig | None = None,
         metadata: Mapping[str, str] | None = None,
         channel_options: Sequence[tuple[str, object]] = (),
+        token: str | None = None,
         sleep=None,
     ) -> None:
-        super().__init__(server, timeout, retry, tls, metadata)
+        super().__init__(server, timeout, retry, tls, metadata, token)
         args = _channel_args(tls, channel_options)
         if self.secure:
             self._channel = grpc.aio.secure_channel(self.target, self._credentials(), options=args)

@@ -203,6 +203,7 @@ class _RestBase:
         tls: TLSConfig | None,
         headers: Mapping[str, str] | None,
         multipart: bool = False,
+        token: str | None = None,
     ) -> None:
         if not base_url.startswith(("http://", "https://")):
             raise ValueError(f"REST base_url must start with http:// or https://, got {base_url!r}")
@@ -212,6 +213,8 @@ class _RestBase:
         self.tls = tls
         self.multipart = multipart
         self._headers = {"user-agent": USER_AGENT, **(headers or {})}
+        if token:
+            self._headers["authorization"] = f"Bearer {token}"
 
     def _client_kwargs(self) -> dict[str, Any]:
         kw: dict[str, Any] = {"base_url": self.base_url, "headers": self._headers}
@@ -223,7 +226,8 @@ class _RestBase:
 class RestClient(_RestBase):
     """Synchronous REST client::
 
-    ``multipart=True`` uploads the image as a raw file part instead of base64 JSON.
+    ``multipart=True`` uploads the image as a raw file part instead of base64 JSON; ``token`` is sent
+    as ``Authorization: Bearer <token>`` (servers started with ``--auth-token-file``).
 
         with RestClient("http://localhost:8080") as c:
             resp = c.estimate(EstimateRequest(image=load_image("img.png"), camera=cam, detections=dets))
@@ -240,9 +244,10 @@ class RestClient(_RestBase):
         headers: Mapping[str, str] | None = None,
         transport: httpx.BaseTransport | None = None,
         multipart: bool = False,
+        token: str | None = None,
         sleep=time.sleep,
     ) -> None:
-        super().__init__(base_url, timeout, retry, tls, headers, multipart)
+        super().__init__(base_url, timeout, retry, tls, headers, multipart, token)
         self._sleep = sleep
         self._http = httpx.Client(transport=transport, **self._client_kwargs())
 
@@ -311,9 +316,10 @@ class AsyncRestClient(_RestBase):
         headers: Mapping[str, str] | None = None,
         transport: httpx.AsyncBaseTransport | None = None,
         multipart: bool = False,
+        token: str | None = None,
         sleep=None,
     ) -> None:
-        super().__init__(base_url, timeout, retry, tls, headers, multipart)
+        super().__init__(base_url, timeout, retry, tls, headers, multipart, token)
         self._sleep = sleep
         self._http = httpx.AsyncClient(transport=transport, **self._client_kwargs())
 

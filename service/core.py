@@ -10,7 +10,11 @@ It owns the engine, the batcher, the decode thread pool, the metrics and readine
   with :class:`Draining` and waits for in-flight requests.
 
 Validation order: options, camera, detection count, then per detection obj_id, bbox numbers, initial
-pose; then the image (bytes, pixels, decoding) and the bboxes against the image size.
+pose; then the image (bytes, format, header size, decoding) and the bboxes against the image size.
+Every number must be finite and within a physical range (:data:`LIMITS`), so the model never sees
+values that overflow; a pose that still comes out non-finite fails the request with
+:class:`NonFinitePose` naming the detection (never NaN / null in a 200). Anything unexpected becomes
+:class:`InternalError` carrying only the call id (the stack goes to the log).
 """
 
 from __future__ import annotations
@@ -34,11 +38,15 @@ from crt6d.service.errors import (
     InvalidCamera,
     InvalidOption,
     InvalidPose,
+    NonFinitePose,
     NotReady,
     ObjectNotFound,
+    QueueFull,
     ServiceError,
     TooManyDetections,
+    internal_error,
     mapping_for,
+    new_request_id,
 )
 from crt6d.service.metrics import ServiceMetrics
 from crt6d.service.schemas import (
@@ -60,6 +68,18 @@ log = logging.getLogger(__name__)
 
 
 # ---------------------------------------------------------------------------------------------- validation
+#: physical ranges of the numeric inputs (px, mm)
+LIMITS = {
+    "pixel_coord": 1e6,  # |x|, |y|, w, h of a bbox; |cx|, |cy|, |skew| of K; px
+    "min_bbox_side": 1.0,  # px: a detection smaller than a pixel is no detection
+    "focal": (1.0, 1e6),  # fx, fy in px
+    "translation": 1e6,  # |t| components of an initial pose, mm (1 km)
+    "min_depth": 1.0,  # tz of an initial pose, mm
+    "request_id_chars": 256,
+    "frame_id": 2**64 - 1,  # the gRPC field is uint64
+}
+
+
 def _finite_list(values, n: int, field: str, exc: type[ServiceError], what: str) -> np.ndarray:
     try:
         arr = np.asarray(list(values) if values is not None else [], dtype=np.float64).reshape(-1)
@@ -78,10 +98,15 @@ def validate_camera(camera: CameraInput | None) -> np.ndarray:
         raise InvalidCamera("camera intrinsics are required (fx, fy, cx, cy or K)", field="camera")
     if camera.K is not None and len(camera.K) > 0:
         K = _finite_list(camera.K, 9, "camera.K", InvalidCamera, "row-major 3x3").reshape(3, 3)
-        if K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise InvalidCamera(f"focal lengths K[0], K[4] must be > 0, got {K[0, 0]}, {K[1, 1]}", field="camera.K")
+        lo, hi = LIMITS["focal"]
+        if not (lo <= K[0, 0] <= hi and lo <= K[1, 1] <= hi):
+            raise InvalidCamera(
+                f"focal lengths K[0], K[4] must be in [{lo:g}, {hi:g}] px, got {K[0, 0]}, {K[1, 1]}", field="camera.K"
+            )
         if not np.allclose(K[2], [0.0, 0.0, 1.0], atol=1e-6) or abs(K[1, 0]) > 1e-9:
             raise InvalidCamera(f"must be a pinhole matrix with last row 0 0 1, got {K.tolist()}", field="camera.K")
+        if max(abs(K[0, 1]), abs(K[0, 2]), abs(K[1, 2])) > LIMITS["pixel_coord"]:
+            raise InvalidCamera(f"skew and principal point must be within +-{LIMITS['pixel_coord']:g} px", field="camera.K")
         return K
     values = {}
     for name in ("fx", "fy", "cx", "cy"):
@@ -94,8 +119,12 @@ def validate_camera(camera: CameraInput | None) -> np.ndarray:
             raise InvalidCamera(f"must be a number, got {v!r}", field=f"camera.{name}") from None
         if not math.isfinite(v):
             raise InvalidCamera(f"must be finite, got {v}", field=f"camera.{name}")
-        if name in ("fx", "fy") and v <= 0:
-            raise InvalidCamera(f"must be > 0, got {v}", field=f"camera.{name}")
+        if name in ("fx", "fy"):
+            lo, hi = LIMITS["focal"]
+            if not lo <= v <= hi:
+                raise InvalidCamera(f"must be in [{lo:g}, {hi:g}] px, got {v}", field=f"camera.{name}")
+        elif abs(v) > LIMITS["pixel_coord"]:
+            raise InvalidCamera(f"must be within +-{LIMITS['pixel_coord']:g} px, got {v}", field=f"camera.{name}")
         values[name] = v
     return np.array([[values["fx"], 0.0, values["cx"]], [0.0, values["fy"], values["cy"]], [0.0, 0.0, 1.0]])
 
@@ -120,8 +149,12 @@ def validate_pose(pose, field: str, tolerance: float) -> tuple[np.ndarray, np.nd
             field=f"{field}.R",
         )
     t = _finite_list(pose.t, 3, f"{field}.t", InvalidPose, "translation in mm")
-    if t[2] <= 0:
-        raise InvalidPose(f"tz must be > 0 (object in front of the camera), got {t[2]}", field=f"{field}.t")
+    if t[2] < LIMITS["min_depth"]:
+        raise InvalidPose(
+            f"tz must be >= {LIMITS['min_depth']:g} mm (object in front of the camera), got {t[2]}", field=f"{field}.t"
+        )
+    if np.abs(t).max() > LIMITS["translation"]:
+        raise InvalidPose(f"components must be within +-{LIMITS['translation']:g} mm, got {t.tolist()}", field=f"{field}.t")
     return R, t
 
 
@@ -129,6 +162,11 @@ def validate_bbox(bbox, field: str) -> np.ndarray:
     b = _finite_list(bbox, 4, field, InvalidBBox, "[x, y, w, h] px")
     if b[2] <= 0 or b[3] <= 0:
         raise InvalidBBox(f"is empty: width and height must be > 0, got {b.tolist()}", field=field)
+    lo, hi = LIMITS["min_bbox_side"], LIMITS["pixel_coord"]
+    if b[2] < lo or b[3] < lo:
+        raise InvalidBBox(f"width and height must be >= {lo:g} px, got {b.tolist()}", field=field)
+    if np.abs(b).max() > hi:
+        raise InvalidBBox(f"numbers must be within +-{hi:g} px, got {b.tolist()}", field=field)
     return b
 
 
@@ -165,6 +203,7 @@ class PoseService:
             metrics=self.metrics,
         )
         self._pool = ThreadPoolExecutor(config.decode_workers, thread_name_prefix="crt6d-decode")
+        self._decoding = 0  # requests waiting for or in the decode pool (bounded by max_decode_queue)
         self._ready = False
         self._draining = False
         self._inflight = 0
@@ -278,9 +317,11 @@ class PoseService:
             self.record(transport, exc, started)
             raise
         except Exception as exc:
-            log.exception("estimate failed")
-            self.record(transport, exc, started)
-            raise
+            call_id = request.call_id or new_request_id()
+            log.exception("estimate failed (request id %s)", call_id)
+            err = internal_error(call_id)
+            self.record(transport, err, started)
+            raise err from exc
         self.record(transport, None, started)
         return result
 
@@ -316,6 +357,11 @@ class PoseService:
         if not budgets and cfg.default_deadline_ms is not None:
             budgets.append(cfg.default_deadline_ms / 1000.0)
         deadline = started + min(budgets) if budgets else None
+        if not isinstance(request.request_id, str) or len(request.request_id) > LIMITS["request_id_chars"]:
+            raise InvalidOption(f"must be a string of at most {LIMITS['request_id_chars']} characters", field="request_id")
+        fid = request.frame_id
+        if isinstance(fid, bool) or not isinstance(fid, (int, np.integer)) or not 0 <= fid <= LIMITS["frame_id"]:
+            raise InvalidOption(f"must be an integer in [0, 2^64 - 1], got {fid!r}", field="frame_id")
         K = validate_camera(request.camera)
         dets: list[DetectionInput] = list(request.detections or [])
         if len(dets) > cfg.max_detections:
@@ -339,6 +385,9 @@ class PoseService:
             )
         return _Parsed(K, n_iter, obj_idx, np.array(bboxes).reshape(-1, 4), scores, init, deadline)
 
+    def _decoded(self) -> None:
+        self._decoding -= 1
+
     def _prepare(self, request: EstimateRequest, parsed: _Parsed) -> tuple[list[np.ndarray], np.ndarray]:
         """Decode thread: image -> validated bboxes -> crops."""
         cfg = self.config
@@ -352,7 +401,16 @@ class PoseService:
         opts = request.options or EstimateOptions()
         parsed = self._parse(request, started)
         loop = asyncio.get_running_loop()
-        crops, boxes = await loop.run_in_executor(self._pool, self._prepare, request, parsed)
+        if self._decoding >= self.config.max_decode_queue:
+            raise QueueFull(
+                f"decode queue full ({self._decoding} of {self.config.max_decode_queue} requests)",
+                retry_after_s=1.0,
+            )
+        self._decoding += 1
+        job = self._pool.submit(self._prepare, request, parsed)
+        # counted until the thread is done with it, even when the caller gives up first
+        job.add_done_callback(lambda _: loop.call_soon_threadsafe(self._decoded))
+        crops, boxes = await asyncio.wrap_future(job)
         decoded = time.monotonic()
         self.metrics.observe_stage("decode", decoded - started)
         results: list[CropResult] = []
@@ -377,6 +435,14 @@ class PoseService:
             finally:
                 for fut in futures:
                     fut.cancel()  # no-op when done; drops still-queued crops otherwise
+        for i, r in enumerate(results):
+            parts = (r.R, r.t) if r.kp2d is None else (r.R, r.t, r.kp2d)
+            if not all(np.isfinite(p).all() for p in parts):
+                raise NonFinitePose(
+                    "the model's estimate for this detection is not finite (NaN or infinity); "
+                    "check its bbox, the camera and the initial pose",
+                    field=f"detections[{i}]",
+                )
         finished = time.monotonic()
         self.metrics.observe_stage("total", finished - started)
         poses = [self._pose(request.detections[i], parsed, i, r, opts) for i, r in enumerate(results)]

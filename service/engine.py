@@ -19,21 +19,19 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import io
 import logging
 import tempfile
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 from torch.utils import _pytree as pytree
 
 from crt6d.model import geometry
 from crt6d.model.crop import crop_image
-from crt6d.service.errors import ImageDecodeError, ImageTooLarge
-from crt6d.service.schemas import CropJob, CropResult, ImageInput, ModelInfo, ObjectInfo
+from crt6d.service.images import decode_image  # noqa: F401  (re-export)
+from crt6d.service.schemas import CropJob, CropResult, ModelInfo, ObjectInfo
 
 log = logging.getLogger(__name__)
 
@@ -41,46 +39,8 @@ BOX_SCALE = 1.2  # test-time crop box = 1.2 x max(w, h) of the detection (paper,
 
 
 # --------------------------------------------------------------------------------------- image decoding
-def _peek_size(data: bytes) -> tuple[int, int] | None:
-    """(width, height) from the file header without decoding the pixels (decompression-bomb guard)."""
-    try:
-        from PIL import Image
-
-        with Image.open(io.BytesIO(data)) as im:
-            return int(im.size[0]), int(im.size[1])
-    except Exception:
-        return None
-
-
-def decode_image(image: ImageInput, *, max_bytes: int, max_pixels: int) -> np.ndarray:
-    """ImageInput -> HxWx3 uint8 RGB. Raises ImageDecodeError / ImageTooLarge naming the field ``image``."""
-    if image.raw_rgb is not None:
-        w, h = int(image.raw_width), int(image.raw_height)
-        if w <= 0 or h <= 0:
-            raise ImageDecodeError(f"raw image size must be positive, got {w}x{h}", field="image")
-        if w * h > max_pixels:
-            raise ImageTooLarge(f"{w}x{h} = {w * h} pixels exceeds the limit of {max_pixels}", field="image")
-        if len(image.raw_rgb) != w * h * 3:
-            raise ImageDecodeError(
-                f"raw RGB image of {w}x{h} needs {w * h * 3} bytes, got {len(image.raw_rgb)}", field="image"
-            )
-        return np.frombuffer(image.raw_rgb, dtype=np.uint8).reshape(h, w, 3)
-    data = image.encoded
-    if not data:
-        raise ImageDecodeError("no image bytes", field="image")
-    if len(data) > max_bytes:
-        raise ImageTooLarge(f"{len(data)} bytes exceeds the limit of {max_bytes}", field="image")
-    size = _peek_size(data)
-    if size is not None and size[0] * size[1] > max_pixels:
-        raise ImageTooLarge(
-            f"{size[0]}x{size[1]} = {size[0] * size[1]} pixels exceeds the limit of {max_pixels}", field="image"
-        )
-    bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
-    if bgr is None or bgr.size == 0:
-        raise ImageDecodeError("image bytes could not be decoded (PNG, JPEG, BMP, TIFF, WebP)", field="image")
-    if bgr.shape[0] * bgr.shape[1] > max_pixels:
-        raise ImageTooLarge(f"{bgr.shape[1]}x{bgr.shape[0]} pixels exceeds the limit of {max_pixels}", field="image")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+# decode_image lives in crt6d.service.images (sizes bounded from the header before decoding); it is
+# re-exported here for the callers that import it from the engine.
 
 
 # ----------------------------------------------------------------------------------------- device choice

@@ -8,9 +8,16 @@ checks that none is missing)::
     │   ├── ImageDecodeError            undecodable / empty image bytes
     │   ├── InvalidCamera               NaN / non-positive intrinsics, malformed K
     │   ├── InvalidBBox                 empty bbox, or one outside the image
-    │   ├── InvalidPose                 initial pose: R not a rotation, t not finite, tz <= 0
-    │   └── InvalidOption               iterations out of range, bad deadline_ms, ...
+    │   ├── InvalidPose                 initial pose: R not a rotation, t not finite, tz out of range
+    │   ├── InvalidOption               iterations out of range, bad deadline_ms, ...
+    │   ├── UnsupportedMediaType   415  INVALID_ARGUMENT    request Content-Type not JSON / multipart
+    │   ├── UnsupportedImageFormat 415  INVALID_ARGUMENT    image format outside the allow-list
+    │   └── NonFinitePose          422  INVALID_ARGUMENT    the estimate of a detection came out non-finite
+    │                                                       (``field`` = ``detections[i]``; never NaN in a 200)
+    ├── Unauthenticated            401  UNAUTHENTICATED     missing or wrong bearer token
     ├── ObjectNotFound             404  NOT_FOUND           unknown obj_id
+    ├── RouteNotFound              404  NOT_FOUND           REST: no such path
+    ├── MethodNotAllowed           405  UNIMPLEMENTED       REST: path exists, method does not
     ├── PayloadTooLarge            413  RESOURCE_EXHAUSTED  request exceeds a configured size limit
     │   ├── ImageTooLarge               too many bytes or pixels
     │   └── TooManyDetections
@@ -21,11 +28,14 @@ checks that none is missing)::
     │   └── Draining                    shutting down (SIGTERM)
     └── InternalError              500  INTERNAL            a bug or a model failure
 
-Transports never choose a status themselves: they call :func:`mapping_for` and convert.
+Transports never choose a status themselves: they call :func:`mapping_for` and convert. Anything that
+is not a :class:`ServiceError` is INTERNAL: the client gets the error body with a request id (never the
+exception's text, see :func:`internal_error`); the stack goes to the log under the same id.
 """
 
 from __future__ import annotations
 
+import secrets
 from dataclasses import dataclass
 
 import grpc
@@ -66,7 +76,31 @@ class InvalidOption(InvalidArgument):
     pass
 
 
+class UnsupportedMediaType(InvalidArgument):
+    pass
+
+
+class UnsupportedImageFormat(InvalidArgument):
+    pass
+
+
+class NonFinitePose(InvalidArgument):
+    pass
+
+
+class Unauthenticated(ServiceError):
+    pass
+
+
 class ObjectNotFound(ServiceError):
+    pass
+
+
+class RouteNotFound(ServiceError):
+    pass
+
+
+class MethodNotAllowed(ServiceError):
     pass
 
 
@@ -127,7 +161,13 @@ ERROR_TABLE: dict[type[ServiceError], ErrorMapping] = {
     InvalidBBox: ErrorMapping(400, grpc.StatusCode.INVALID_ARGUMENT, "invalid_bbox"),
     InvalidPose: ErrorMapping(400, grpc.StatusCode.INVALID_ARGUMENT, "invalid_pose"),
     InvalidOption: ErrorMapping(400, grpc.StatusCode.INVALID_ARGUMENT, "invalid_option"),
+    UnsupportedMediaType: ErrorMapping(415, grpc.StatusCode.INVALID_ARGUMENT, "unsupported_media_type"),
+    UnsupportedImageFormat: ErrorMapping(415, grpc.StatusCode.INVALID_ARGUMENT, "unsupported_image_format"),
+    NonFinitePose: ErrorMapping(422, grpc.StatusCode.INVALID_ARGUMENT, "non_finite_pose"),
+    Unauthenticated: ErrorMapping(401, grpc.StatusCode.UNAUTHENTICATED, "unauthenticated"),
     ObjectNotFound: ErrorMapping(404, grpc.StatusCode.NOT_FOUND, "unknown_object"),
+    RouteNotFound: ErrorMapping(404, grpc.StatusCode.NOT_FOUND, "no_route"),
+    MethodNotAllowed: ErrorMapping(405, grpc.StatusCode.UNIMPLEMENTED, "method_not_allowed"),
     PayloadTooLarge: ErrorMapping(413, grpc.StatusCode.RESOURCE_EXHAUSTED, "too_large"),
     ImageTooLarge: ErrorMapping(413, grpc.StatusCode.RESOURCE_EXHAUSTED, "image_too_large"),
     TooManyDetections: ErrorMapping(413, grpc.StatusCode.RESOURCE_EXHAUSTED, "too_many_detections"),
@@ -148,7 +188,22 @@ def mapping_for(error: BaseException) -> ErrorMapping:
     return ERROR_TABLE[InternalError]
 
 
-def error_body(error: ServiceError) -> dict:
+def new_request_id() -> str:
+    """A short random id naming one call in the error body, the response headers and the log."""
+    return secrets.token_hex(8)
+
+
+def internal_error(request_id: str) -> InternalError:
+    """The error a client sees for anything unexpected: no exception text, only the request id."""
+    return InternalError(f"internal error (request id {request_id}); the server log has the details")
+
+
+def as_service_error(error: BaseException, request_id: str) -> ServiceError:
+    """``error`` itself when it is a :class:`ServiceError`, else :func:`internal_error`."""
+    return error if isinstance(error, ServiceError) else internal_error(request_id)
+
+
+def error_body(error: ServiceError, request_id: str = "") -> dict:
     """The JSON error body of the REST API (the gRPC stream's in-band Error carries the same fields)."""
     m = mapping_for(error)
     body = {
@@ -160,4 +215,6 @@ def error_body(error: ServiceError) -> dict:
     }
     if isinstance(error, QueueFull):
         body["retry_after_s"] = error.retry_after_s
+    if request_id:
+        body["request_id"] = request_id
     return {"error": body}

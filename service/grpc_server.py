@@ -6,6 +6,12 @@ work. Unary errors abort with the status of the one error table; trailing metada
 to ``stream_max_inflight`` frames of a stream at once (they batch with each other and with other
 clients), answers strictly in frame order, and reports a bad frame in-band (``Error``) without ending
 the stream.
+
+One interceptor (:class:`GuardInterceptor`) wraps every method: bearer token (``authorization``
+metadata; ``grpc.health.v1.Health`` stays open for probes), a call id (trailing metadata
+``crt6d-request-id``), and the error mapping: a :class:`ServiceError` aborts with its table row,
+anything else with INTERNAL and the call id only (the stack goes to the log). The server bounds the
+calls it serves at once (``maximum_concurrent_rpcs``; more get RESOURCE_EXHAUSTED) and the message size.
 """
 
 from __future__ import annotations
@@ -21,7 +27,8 @@ from grpc_reflection.v1alpha import reflection
 
 from crt6d.proto.crt6d.v1 import pose_pb2, pose_service_pb2, pose_service_pb2_grpc
 from crt6d.service.core import PoseService
-from crt6d.service.errors import QueueFull, ServiceError, mapping_for
+from crt6d.service.errors import QueueFull, ServiceError, Unauthenticated, as_service_error, mapping_for, new_request_id
+from crt6d.service.security import TokenAuth, grpc_method_is_open, read_pem
 from crt6d.service.schemas import (
     CameraInput,
     DetectionInput,
@@ -93,20 +100,23 @@ def result_to_proto(result: EstimateResult) -> pose_pb2.EstimateResponse:
     return out
 
 
-def error_to_proto(exc: BaseException) -> pose_pb2.Error:
+def error_to_proto(exc: BaseException, request_id: str = "") -> pose_pb2.Error:
+    exc = as_service_error(exc, request_id or new_request_id())
     m = mapping_for(exc)
     return pose_pb2.Error(
         code=m.code_name,
         http_status=m.http_status,
-        message=getattr(exc, "message", None) or f"internal error: {type(exc).__name__}",
-        field=getattr(exc, "field", ""),
+        message=exc.message,
+        field=exc.field,
         reason=m.reason,
         retry_after_s=exc.retry_after_s if isinstance(exc, QueueFull) else 0.0,
     )
 
 
-def _trailing_metadata(exc: ServiceError) -> tuple[tuple[str, str], ...]:
+def _trailing_metadata(exc: ServiceError, request_id: str = "") -> tuple[tuple[str, str], ...]:
     md = [("crt6d-reason", mapping_for(exc).reason)]
+    if request_id:
+        md.append(("crt6d-request-id", request_id))
     if exc.field:
         md.append(("crt6d-field", exc.field))
     if isinstance(exc, QueueFull):
@@ -120,24 +130,25 @@ class PoseEstimatorServicer(pose_service_pb2_grpc.PoseEstimatorServicer):
         self.service = service
 
     async def Estimate(self, request, context):
-        try:
-            req = request_from_proto(request, context.time_remaining())
-            result = await self.service.estimate(req, "grpc")
-        except ServiceError as exc:
-            await context.abort(mapping_for(exc).grpc_code, exc.message, trailing_metadata=_trailing_metadata(exc))
+        req = request_from_proto(request, context.time_remaining())
+        req.call_id = _call_id(context)
+        result = await self.service.estimate(req, "grpc")  # errors: GuardInterceptor
         return result_to_proto(result)
 
     async def _frame(self, msg: pose_pb2.EstimateRequest, context) -> pose_pb2.StreamEstimateResponse:
+        rid = f"{_call_id(context)}-{msg.frame_id}"
         try:
-            result = await self.service.estimate(request_from_proto(msg, context.time_remaining()), "grpc_stream")
+            req = request_from_proto(msg, context.time_remaining())
+            req.call_id = rid
+            result = await self.service.estimate(req, "grpc_stream")
             return pose_pb2.StreamEstimateResponse(
                 frame_id=msg.frame_id, request_id=msg.request_id, response=result_to_proto(result)
             )
         except Exception as exc:  # in-band: one bad frame must not end the stream
             if not isinstance(exc, ServiceError):
-                log.exception("stream frame %d failed", msg.frame_id)
+                log.error("stream frame %d failed (request id %s)", msg.frame_id, rid, exc_info=exc)
             return pose_pb2.StreamEstimateResponse(
-                frame_id=msg.frame_id, request_id=msg.request_id, error=error_to_proto(exc)
+                frame_id=msg.frame_id, request_id=msg.request_id, error=error_to_proto(exc, rid)
             )
 
     async def StreamEstimate(self, request_iterator, context):
@@ -173,6 +184,114 @@ class PoseEstimatorServicer(pose_service_pb2_grpc.PoseEstimatorServicer):
         return out
 
 
+# ------------------------------------------------------------------------------------------- interceptor
+_CALL_IDS: dict[int, str] = {}
+
+
+def _call_id(context) -> str:
+    return _CALL_IDS.get(id(context)) or new_request_id()
+
+
+class GuardInterceptor(grpc.aio.ServerInterceptor):
+    """Token check, call id and the error mapping for every method (see the module docstring)."""
+
+    def __init__(self, auth: TokenAuth | None) -> None:
+        self.auth = auth
+
+    async def intercept_service(self, continuation, details):
+        handler = await continuation(details)
+        if handler is None:
+            return None
+        method = details.method
+        authorised = True
+        if self.auth is not None and not grpc_method_is_open(method):
+            md = dict(details.invocation_metadata or ())
+            authorised = self.auth.check(md.get("authorization"))
+
+        async def enter(context) -> str:
+            rid = new_request_id()
+            _CALL_IDS[id(context)] = rid
+            if not authorised:
+                await _abort(context, Unauthenticated(
+                    "missing or invalid bearer token (metadata authorization: Bearer <token>)"
+                ), rid)
+            return rid
+
+        async def fail(context, exc: BaseException, rid: str):
+            if isinstance(exc, grpc.aio.AbortError) or isinstance(exc, asyncio.CancelledError):
+                raise exc
+            err = as_service_error(exc, rid)
+            if err is not exc:
+                log.error("unhandled error in %s (request id %s)", method, rid, exc_info=exc)
+            await _abort(context, err, rid)
+
+        if handler.unary_unary is not None:
+            inner = handler.unary_unary
+
+            async def unary_unary(request, context):
+                rid = await enter(context)
+                try:
+                    return await inner(request, context)
+                except BaseException as exc:  # noqa: BLE001 - re-raised or mapped
+                    await fail(context, exc, rid)
+                finally:
+                    _CALL_IDS.pop(id(context), None)
+
+            return grpc.unary_unary_rpc_method_handler(
+                unary_unary, request_deserializer=handler.request_deserializer,
+                response_serializer=handler.response_serializer,
+            )
+
+        def streaming(inner):
+            async def call(request_or_iterator, context):
+                rid = await enter(context)
+                try:
+                    result = inner(request_or_iterator, context)
+                    if hasattr(result, "__aiter__"):
+                        async for item in result:
+                            yield item
+                    else:  # a coroutine (stream-unary)
+                        yield await result
+                except BaseException as exc:  # noqa: BLE001 - re-raised or mapped
+                    await fail(context, exc, rid)
+                finally:
+                    _CALL_IDS.pop(id(context), None)
+
+            return call
+
+        if handler.unary_stream is not None:
+            return grpc.unary_stream_rpc_method_handler(
+                streaming(handler.unary_stream), request_deserializer=handler.request_deserializer,
+                response_serializer=handler.response_serializer,
+            )
+        if handler.stream_stream is not None:
+            return grpc.stream_stream_rpc_method_handler(
+                streaming(handler.stream_stream), request_deserializer=handler.request_deserializer,
+                response_serializer=handler.response_serializer,
+            )
+        if handler.stream_unary is not None:
+            inner_su = handler.stream_unary
+
+            async def stream_unary(request_iterator, context):
+                rid = await enter(context)
+                try:
+                    return await inner_su(request_iterator, context)
+                except BaseException as exc:  # noqa: BLE001
+                    await fail(context, exc, rid)
+                finally:
+                    _CALL_IDS.pop(id(context), None)
+
+            return grpc.stream_unary_rpc_method_handler(
+                stream_unary, request_deserializer=handler.request_deserializer,
+                response_serializer=handler.response_serializer,
+            )
+        return handler
+
+
+async def _abort(context, err: ServiceError, rid: str) -> None:
+    await context.abort(mapping_for(err).grpc_code, err.message, trailing_metadata=_trailing_metadata(err, rid))
+
+
 # ------------------------------------------------------------------------------------------------ server
 @dataclasses.dataclass
 class GrpcServer:
@@ -188,11 +307,32 @@ class GrpcServer:
         await self.server.stop(grace_s)
 
 
-def build_grpc_server(service: PoseService, *, host: str = "0.0.0.0", port: int = 50051) -> GrpcServer:
-    """PoseEstimator + Health + reflection on ``host:port`` (0 = a free port). Call ``await start()``."""
-    max_msg = service.config.grpc_max_message_bytes
+def server_credentials(config) -> grpc.ServerCredentials | None:
+    """TLS (and with ``tls_client_ca`` mutual TLS) credentials from the config; None = plaintext."""
+    if config.tls_cert is None:
+        return None
+    ca = read_pem(config.tls_client_ca)
+    return grpc.ssl_server_credentials(
+        [(read_pem(config.tls_key), read_pem(config.tls_cert))], root_certificates=ca, require_client_auth=ca is not None
+    )
+
+
+def build_grpc_server(
+    service: PoseService, *, host: str = "0.0.0.0", port: int = 50051, auth: TokenAuth | None = None
+) -> GrpcServer:
+    """PoseEstimator + Health + reflection on ``host:port`` (0 = a free port). Call ``await start()``.
+    TLS and tokens come from ``service.config`` (``auth`` overrides the token file)."""
+    cfg = service.config
+    if auth is None:
+        auth = TokenAuth.from_config(cfg)
     server = grpc.aio.server(
-        options=[("grpc.max_receive_message_length", max_msg), ("grpc.max_send_message_length", max_msg)]
+        interceptors=[GuardInterceptor(auth)],
+        options=[
+            ("grpc.max_receive_message_length", cfg.grpc_max_receive_bytes),
+            ("grpc.max_send_message_length", cfg.grpc_max_message_bytes),
+            ("grpc.max_metadata_size", 16 * 1024),
+        ],
+        maximum_concurrent_rpcs=cfg.grpc_max_concurrent_rpcs,
     )
     pose_service_pb2_grpc.add_PoseEstimatorServicer_to_server(PoseEstimatorServicer(service), server)
     health_servicer = health.aio.HealthServicer()
@@ -200,7 +340,9 @@ def build_grpc_server(service: PoseService, *, host: str = "0.0.0.0", port: int 
     reflection.enable_server_reflection(
         (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME), server
     )
-    bound = server.add_insecure_port(f"{host}:{port}")
+    creds = server_credentials(cfg)
+    address = f"{host}:{port}"
+    bound = server.add_insecure_port(address) if creds is None else server.add_secure_port(address, creds)
     if bound == 0:
         raise OSError(f"could not bind gRPC to {host}:{port}")
 

@@ -6,6 +6,12 @@ checkpoint, warm the model up through the batcher, then turn ready.
 SIGTERM / SIGINT: readiness goes first (``/readyz`` 503, health NOT_SERVING, new requests 503 /
 UNAVAILABLE), in-flight requests finish, then both servers stop; the whole shutdown takes at most
 ``--grace-s`` seconds (work still running then is cancelled).
+
+Security: ``--tls-cert/--tls-key`` put TLS on both ports (``--tls-client-ca``: mutual TLS, clients need
+a certificate from that CA); ``--auth-token-file`` requires ``Authorization: Bearer <token>`` (gRPC:
+``authorization`` metadata) on every call but the probes (see :mod:`crt6d.service.security`).
+OpenCV's own pixel limit (``OPENCV_IO_MAX_IMAGE_PIXELS``) is set to ``--max-image-pixels`` before cv2
+loads, unless the environment already sets it.
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ import argparse
 import asyncio
 import contextlib
 import logging
+import os
 import signal
 import sys
 import time
@@ -44,6 +51,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--default-deadline-ms", type=float, default=d.default_deadline_ms)
     p.add_argument("--torch-threads", type=int, default=d.torch_threads)
     p.add_argument("--grace-s", type=float, default=d.grace_s, help="SIGTERM: seconds for in-flight work")
+    p.add_argument("--max-decode-queue", type=int, default=d.max_decode_queue,
+                   help="requests waiting for or in decoding before 429")
+    p.add_argument("--grpc-max-concurrent-rpcs", type=int, default=d.grpc_max_concurrent_rpcs,
+                   help="gRPC calls served at once (streams included); more get RESOURCE_EXHAUSTED")
+    p.add_argument("--http-max-concurrent-requests", type=int, default=d.http_max_concurrent_requests,
+                   help="REST estimate requests at once; more get 429")
+    p.add_argument("--stream-max-inflight", type=int, default=d.stream_max_inflight,
+                   help="frames of one gRPC stream processed at once")
+    s = p.add_argument_group("security")
+    s.add_argument("--tls-cert", type=Path, default=None, metavar="PEM", help="server certificate (chain): TLS on both ports")
+    s.add_argument("--tls-key", type=Path, default=None, metavar="PEM", help="private key of --tls-cert")
+    s.add_argument("--tls-client-ca", type=Path, default=None, metavar="PEM",
+                   help="CA bundle: require client certificates signed by it (mutual TLS)")
+    s.add_argument("--auth-token-file", type=Path, default=None, metavar="FILE",
+                   help="bearer tokens, one per line; every call but /healthz, /readyz, /metrics and gRPC health needs one")
+    s.add_argument("--metrics-auth", action="store_true", help="/metrics needs a token too")
     p.add_argument("--no-warmup", action="store_true")
     p.add_argument("--log-level", default="info")
     return p
@@ -56,7 +79,11 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
         max_delay_ms=args.max_delay_ms, max_queue=args.max_queue, max_image_bytes=args.max_image_bytes,
         max_image_pixels=args.max_image_pixels, max_detections=args.max_detections,
         default_deadline_ms=args.default_deadline_ms, torch_threads=args.torch_threads,
-        grace_s=args.grace_s, warmup=not args.no_warmup,
+        grace_s=args.grace_s, warmup=not args.no_warmup, max_decode_queue=args.max_decode_queue,
+        grpc_max_concurrent_rpcs=args.grpc_max_concurrent_rpcs,
+        http_max_concurrent_requests=args.http_max_concurrent_requests, stream_max_inflight=args.stream_max_inflight,
+        tls_cert=args.tls_cert, tls_key=args.tls_key, tls_client_ca=args.tls_client_ca,
+        auth_token_file=args.auth_token_file, metrics_auth=args.metrics_auth,
     )
 
 
@@ -80,8 +107,10 @@ class Runner:
         from crt6d.service.engine import load_engine
         from crt6d.service.grpc_server import build_grpc_server
         from crt6d.service.rest import create_app
+        from crt6d.service.security import TokenAuth
 
         cfg = self.config
+        auth = TokenAuth.from_config(cfg)
         if cfg.torch_threads:
             import torch
 
@@ -92,7 +121,7 @@ class Runner:
                 channels_last=cfg.channels_last,
             )
         self.service = PoseService(self.engine, cfg)
-        self._grpc = build_grpc_server(self.service, host=cfg.host, port=cfg.grpc_port)
+        self._grpc = build_grpc_server(self.service, host=cfg.host, port=cfg.grpc_port, auth=auth)
         await self._grpc.start()
         self.grpc_port = self._grpc.port
 
@@ -101,10 +130,17 @@ class Runner:
             def capture_signals(self):  # signals are ours (drain first), not uvicorn's
                 yield
 
+        tls: dict = {}
+        if cfg.tls_cert is not None:
+            import ssl
+
+            tls = {"ssl_certfile": str(cfg.tls_cert), "ssl_keyfile": str(cfg.tls_key)}
+            if cfg.tls_client_ca is not None:
+                tls |= {"ssl_ca_certs": str(cfg.tls_client_ca), "ssl_cert_reqs": ssl.CERT_REQUIRED}
         self._uvicorn = _Server(
             uvicorn.Config(
-                create_app(self.service), host=cfg.host, port=cfg.http_port, lifespan="off",
-                log_level="warning", access_log=False, timeout_graceful_shutdown=max(cfg.grace_s, 0.1),
+                create_app(self.service, auth=auth), host=cfg.host, port=cfg.http_port, lifespan="off",
+                log_level="warning", access_log=False, timeout_graceful_shutdown=max(cfg.grace_s, 0.1), **tls,
             )
         )
         self._http_task = asyncio.ensure_future(self._uvicorn.serve())
@@ -114,7 +150,11 @@ class Runner:
                 raise OSError(f"HTTP server did not start on {cfg.host}:{cfg.http_port}")
             await asyncio.sleep(0.01)
         self.http_port = self._uvicorn.servers[0].sockets[0].getsockname()[1]
-        log.info("REST on http://%s:%d, gRPC on %s:%d; warming up", cfg.host, self.http_port, cfg.host, self.grpc_port)
+        log.info(
+            "REST on %s://%s:%d, gRPC on %s:%d (%s%s); warming up", "https" if tls else "http", cfg.host,
+            self.http_port, cfg.host, self.grpc_port, "mutual TLS" if cfg.tls_client_ca else ("TLS" if tls else "plaintext"),
+            ", bearer tokens" if auth is not None else ", no authentication",
+        )
         await self.service.start()
         info = self.service.model_info
         log.info(
@@ -172,7 +212,30 @@ def main(argv: list[str] | None = None) -> int:
     except ValidationError as exc:
         print(f"crt6d serve: invalid configuration:\n{exc}", file=sys.stderr)
         return 2
+    for path in (config.tls_cert, config.tls_key, config.tls_client_ca, config.auth_token_file):
+        if path is not None and not Path(path).is_file():
+            print(f"crt6d serve: {path} is not a readable file", file=sys.stderr)
+            return 2
+    if config.auth_token_file is not None:
+        from crt6d.service.security import load_tokens
+
+        try:
+            load_tokens(config.auth_token_file)
+        except (OSError, ValueError) as exc:
+            print(f"crt6d serve: {exc}", file=sys.stderr)
+            return 2
+    set_opencv_pixel_limit(config.max_image_pixels)
     return asyncio.run(serve(config))
+
+
+def set_opencv_pixel_limit(max_pixels: int) -> None:
+    """OpenCV's own decode limit (a second wall behind the header check); it reads the variable once,
+    when cv2 loads, so this must run first."""
+    if "OPENCV_IO_MAX_IMAGE_PIXELS" in os.environ:
+        return
+    os.environ["OPENCV_IO_MAX_IMAGE_PIXELS"] = str(max_pixels)
+    if "cv2" in sys.modules:
+        log.warning("cv2 was loaded before the pixel limit was set; OpenCV keeps its default limit")
 
 
 if __name__ == "__main__":  # pragma: no cover

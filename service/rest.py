@@ -14,17 +14,35 @@ import base64
 import binascii
 import dataclasses
 import json
+import logging
 import math
+import re
 import time
 from typing import Any
 
 from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from crt6d.service.core import PoseService
-from crt6d.service.errors import ImageDecodeError, InvalidArgument, PayloadTooLarge, QueueFull, ServiceError, error_body, mapping_for
+from crt6d.service.errors import (
+    ImageDecodeError,
+    InvalidArgument,
+    MethodNotAllowed,
+    PayloadTooLarge,
+    QueueFull,
+    RouteNotFound,
+    ServiceError,
+    Unauthenticated,
+    UnsupportedMediaType,
+    as_service_error,
+    error_body,
+    mapping_for,
+    new_request_id,
+)
 from crt6d.service.schemas import (
     CameraInput,
     DetectionInput,
@@ -34,6 +52,9 @@ from crt6d.service.schemas import (
     ImageInput,
     PoseInput,
 )
+from crt6d.service.security import TokenAuth, rest_path_is_open
+
+log = logging.getLogger(__name__)
 
 TRANSPORT = "rest"
 
@@ -137,6 +158,7 @@ class ErrorDetail(_Model):
     message: str
     field: str
     retry_after_s: float | None = None
+    request_id: str | None = Field(None, description="names this call in the server log (also X-Request-ID)")
 
 
 class ErrorModel(_Model):
@@ -212,38 +234,116 @@ class SafeJSONResponse(JSONResponse):
             return json.dumps(_sanitise(content), allow_nan=False, separators=(",", ":")).encode()
 
 
-def error_response(exc: ServiceError) -> JSONResponse:
+def error_response(exc: ServiceError, request_id: str = "") -> JSONResponse:
+    """The one REST rendering of an error of the table (status, body, Retry-After, WWW-Authenticate)."""
     m = mapping_for(exc)
     headers = {}
     if isinstance(exc, QueueFull):
         headers["Retry-After"] = str(max(1, math.ceil(exc.retry_after_s)))
-    return SafeJSONResponse(error_body(exc), status_code=m.http_status, headers=headers)
+    if isinstance(exc, Unauthenticated):
+        headers["WWW-Authenticate"] = 'Bearer realm="crt6d"'
+    return SafeJSONResponse(error_body(exc, request_id), status_code=m.http_status, headers=headers)
 
 
-# ------------------------------------------------------------------------------------------------ the app
+def _request_id(request: Request) -> str:
+    return getattr(request.state, "request_id", "") or ""
+
+
+# ------------------------------------------------------------------------------------------ body reading
+JSON_TYPES = ("application/json", "")
+MULTIPART_MAX_PARTS = 8
+MULTIPART_MAX_META_BYTES = 1024 * 1024
+
+
+def _disposition_name(value: bytes) -> str:
+    from python_multipart.multipart import parse_options_header
+
+    _, params = parse_options_header(value)
+    raw = params.get(b"name", b"")
+    return raw.decode("utf-8", "replace")
+
+
+async def _read_multipart(request: Request, content_type: str) -> tuple[bytes, bytes]:
+    """(image bytes, request JSON bytes) from a multipart body, parsed as it streams in: parts are kept in
+    memory (the body size is bounded by :class:`GuardMiddleware`), nothing is spooled to disk."""
+    from python_multipart.exceptions import MultipartParseError
+    from python_multipart.multipart import MultipartParser, parse_options_header
+
+    _, params = parse_options_header(content_type)
+    boundary = params.get(b"boundary")
+    if not boundary:
+        raise InvalidArgument("multipart/form-data needs a boundary parameter", field="content-type")
+    parts: dict[str, bytearray] = {}
+    state = {"name": "", "header": b"", "headers": {}, "count": 0, "buf": None}
+
+    def on_part_begin() -> None:
+        state["count"] += 1
+        if state["count"] > MULTIPART_MAX_PARTS:
+            raise InvalidArgument(f"more than {MULTIPART_MAX_PARTS} multipart parts", field="body")
+        state["headers"] = {}
+        state["buf"] = None
+
+    def on_header_field(data: bytes, start: int, end: int) -> None:
+        state["header"] += data[start:end]
+
+    def on_header_value(data: bytes, start: int, end: int) -> None:
+        key = state["header"].lower()
+        state["headers"][key] = state["headers"].get(key, b"") + data[start:end]
+
+    def on_header_end() -> None:
+        state["header"] = b""
+
+    def on_headers_finished() -> None:
+        name = _disposition_name(state["headers"].get(b"content-disposition", b""))
+        if name in ("image", "request") and name not in parts:
+            parts[name] = bytearray()
+            state["buf"] = parts[name]
+            state["name"] = name
+
+    def on_part_data(data: bytes, start: int, end: int) -> None:
+        buf = state["buf"]
+        if buf is not None:
+            buf += data[start:end]
+            if state["name"] == "request" and len(buf) > MULTIPART_MAX_META_BYTES:
+                raise PayloadTooLarge(f"part 'request' exceeds {MULTIPART_MAX_META_BYTES} bytes", field="request")
+
+    parser = MultipartParser(
+        boundary,
+        {
+            "on_part_begin": on_part_begin, "on_part_data": on_part_data, "on_header_field": on_header_field,
+            "on_header_value": on_header_value, "on_header_end": on_header_end,
+            "on_headers_finished": on_headers_finished,
+        },
+    )
+    try:
+        async for chunk in request.stream():
+            parser.write(chunk)
+        parser.finalize()
+    except MultipartParseError as exc:
+        raise InvalidArgument(f"malformed multipart body ({type(exc).__name__})", field="body") from None
+    if "image" not in parts:
+        raise ImageDecodeError("multipart request needs a file part 'image'", field="image")
+    if "request" not in parts:
+        raise InvalidArgument("multipart request needs a JSON part 'request'", field="request")
+    return bytes(parts["image"]), bytes(parts["request"])
+
+
 async def _read_request(request: Request, service: PoseService) -> EstimateRequest:
-    limit = service.config.max_request_bytes
-    length = request.headers.get("content-length")
-    if length is not None and length.isdigit() and int(length) > limit:
-        raise PayloadTooLarge(f"request body of {length} bytes exceeds the limit of {limit}", field="body")
-    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    """The body (its size is enforced while it streams in, by :class:`GuardMiddleware`) -> EstimateRequest."""
+    content_type = request.headers.get("content-type", "")
+    ctype = content_type.split(";")[0].strip().lower()
     if ctype == "multipart/form-data":
-        form = await request.form(max_files=2, max_fields=4, max_part_size=limit)
-        image_part, meta_part = form.get("image"), form.get("request")
-        if image_part is None or isinstance(image_part, str):
-            raise ImageDecodeError("multipart request needs a file part 'image'", field="image")
-        data = await image_part.read()
-        if meta_part is None:
-            raise InvalidArgument("multipart request needs a JSON part 'request'", field="request")
-        raw = meta_part if isinstance(meta_part, str) else (await meta_part.read()).decode("utf-8", "replace")
+        data, raw = await _read_multipart(request, content_type)
         try:
             meta = EstimateMeta.model_validate_json(raw)
         except ValidationError as exc:
             raise _from_validation_error(exc) from None
         return to_request(meta, ImageInput(encoded=data))
+    if ctype not in JSON_TYPES:
+        raise UnsupportedMediaType(
+            f"Content-Type {ctype!r} is not application/json or multipart/form-data", field="content-type"
+        )
     body = await request.body()
-    if len(body) > limit:
-        raise PayloadTooLarge(f"request body of {len(body)} bytes exceeds the limit of {limit}", field="body")
     try:
         parsed = EstimateBody.model_validate_json(body)
     except ValidationError as exc:
@@ -255,8 +355,100 @@ async def _read_request(request: Request, service: PoseService) -> EstimateReque
     return to_request(parsed, ImageInput(encoded=data))
 
 
-def create_app(service: PoseService) -> FastAPI:
-    """The REST app over ``service`` (no global state: one app per service)."""
+# ------------------------------------------------------------------------------------------ the guard
+_REQUEST_ID_RE = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
+SMALL_BODY_LIMIT = 64 * 1024  # every path but POST /v1/estimate
+
+
+class GuardMiddleware:
+    """Pure ASGI, outside every route: request id, bearer token, body size (Content-Length and while
+    streaming, chunked or not, JSON or multipart), concurrent estimate requests, and the last resort for
+    anything unexpected (500 with the error body and the request id; the stack goes to the log)."""
+
+    def __init__(self, app, service: PoseService, auth: TokenAuth | None) -> None:
+        self.app = app
+        self.service = service
+        self.auth = auth
+        self.active = 0
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        headers = {k.lower(): v for k, v in scope.get("headers", [])}
+        rid = headers.get(b"x-request-id", b"").decode("latin-1")
+        if not _REQUEST_ID_RE.match(rid):
+            rid = new_request_id()
+        scope.setdefault("state", {})["request_id"] = rid
+        started = False
+
+        async def send_with_id(message) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+                message = {**message, "headers": [*message.get("headers", []), (b"x-request-id", rid.encode())]}
+            await send(message)
+
+        counted = False
+        t0 = time.monotonic()
+        path = scope.get("path", "")
+        estimate = path == "/v1/estimate"
+        try:
+            cfg = self.service.config
+            if self.auth is not None and not rest_path_is_open(path, cfg):
+                if not self.auth.check(headers.get(b"authorization")):
+                    raise Unauthenticated("missing or invalid bearer token (Authorization: Bearer <token>)")
+            limit = cfg.max_request_bytes if estimate else SMALL_BODY_LIMIT
+            length = headers.get(b"content-length")
+            if length is not None:
+                if not length.isdigit():
+                    raise InvalidArgument("Content-Length is not a number", field="content-length")
+                if int(length) > limit:
+                    raise PayloadTooLarge(f"request body of {int(length)} bytes exceeds the limit of {limit}", field="body")
+            if estimate and scope.get("method") == "POST":
+                if self.active >= cfg.http_max_concurrent_requests:
+                    raise QueueFull(
+                        f"too many concurrent requests ({self.active} of {cfg.http_max_concurrent_requests})",
+                        retry_after_s=1.0,
+                    )
+                self.active += 1
+                counted = True
+            await self.app(scope, _limited(receive, limit), send_with_id)
+        except Exception as exc:
+            err = as_service_error(exc, rid)
+            if err is not exc:
+                log.error("unhandled error in %s %s (request id %s)", scope.get("method"), path, rid, exc_info=exc)
+            if estimate:
+                self.service.record(TRANSPORT, err, t0)
+            if started:  # too late for an error response: the client sees the connection end
+                return
+            await error_response(err, rid)(scope, receive, send_with_id)
+        finally:
+            if counted:
+                self.active -= 1
+
+
+def _limited(receive, limit: int):
+    """``receive`` that raises PayloadTooLarge as soon as more than ``limit`` body bytes came in."""
+    total = 0
+
+    async def wrapped():
+        nonlocal total
+        message = await receive()
+        if message["type"] == "http.request":
+            total += len(message.get("body", b""))
+            if total > limit:
+                raise PayloadTooLarge(f"request body exceeds the limit of {limit} bytes", field="body")
+        return message
+
+    return wrapped
+
+
+def create_app(service: PoseService, *, auth: TokenAuth | None = None) -> FastAPI:
+    """The REST app over ``service`` (no global state: one app per service); ``auth``: bearer tokens
+    (None = from ``service.config.auth_token_file``, when set)."""
+    if auth is None:
+        auth = TokenAuth.from_config(service.config)
     app = FastAPI(
         title="CRT-6D Serve",
         version="1",
@@ -264,7 +456,34 @@ def create_app(service: PoseService) -> FastAPI:
         "OpenCV camera axes. gRPC: crt6d.v1.PoseEstimator on the gRPC port.",
     )
     app.state.service = service
-    error_responses = {s: {"model": ErrorModel} for s in (400, 404, 413, 429, 503, 504)}
+    app.add_middleware(GuardMiddleware, service=service, auth=auth)
+
+    async def on_service_error(request: Request, exc: ServiceError) -> Response:
+        return error_response(exc, _request_id(request))
+
+    async def on_http_error(request: Request, exc: StarletteHTTPException) -> Response:
+        if exc.status_code == 404:
+            err: ServiceError = RouteNotFound(f"no such path {request.url.path!r}", field="path")
+        elif exc.status_code == 405:
+            err = MethodNotAllowed(f"{request.method} is not allowed on {request.url.path!r}", field="method")
+        elif exc.status_code < 500:
+            err = InvalidArgument(str(exc.detail), field="")
+        else:
+            err = as_service_error(exc, _request_id(request))
+        return error_response(err, _request_id(request))
+
+    async def on_validation_error(request: Request, exc: RequestValidationError) -> Response:
+        errs = exc.errors()
+        loc = tuple(p for p in (errs[0].get("loc", ()) if errs else ()) if p != "body")
+        err = InvalidArgument(str(errs[0].get("msg", "invalid")) if errs else "invalid", field=_loc_to_field(loc) or "body")
+        return error_response(err, _request_id(request))
+
+    app.add_exception_handler(ServiceError, on_service_error)
+    app.add_exception_handler(StarletteHTTPException, on_http_error)
+    app.add_exception_handler(RequestValidationError, on_validation_error)
+    codes = (400, 404, 413, 415, 422, 429, 500, 503, 504) + ((401,) if auth is not None else ())
+    error_responses = {s: {"model": ErrorModel} for s in codes}
+    common_errors = {s: {"model": ErrorModel} for s in (500,) + ((401,) if auth is not None else ())}
 
     @app.post(
         "/v1/estimate",
@@ -292,18 +511,20 @@ def create_app(service: PoseService) -> FastAPI:
     )
     async def estimate(request: Request) -> Response:
         started = time.monotonic()
+        rid = _request_id(request)
         try:
             req = await _read_request(request, service)
         except ServiceError as exc:
             service.record(TRANSPORT, exc, started)
-            return error_response(exc)
+            return error_response(exc, rid)
+        req.call_id = rid
         try:
             result = await service.estimate(req, TRANSPORT)
         except ServiceError as exc:
-            return error_response(exc)
+            return error_response(exc, rid)
         return SafeJSONResponse(result_to_json(result))
 
-    @app.get("/v1/objects", summary="Objects the model knows")
+    @app.get("/v1/objects", summary="Objects the model knows", responses=common_errors)
     async def objects() -> dict:
         return {
             "objects": [dataclasses.asdict(o) for o in service.list_objects()],
@@ -321,7 +542,7 @@ def create_app(service: PoseService) -> FastAPI:
         status = "draining" if service.draining else "loading"
         return JSONResponse({"status": status}, status_code=503)
 
-    @app.get("/metrics", summary="Prometheus metrics")
+    @app.get("/metrics", summary="Prometheus metrics", responses=common_errors if service.config.metrics_auth else {})
     async def metrics() -> Response:
         return Response(service.metrics.render(), media_type=service.metrics.content_type)
 

@@ -68,6 +68,7 @@ class EstimateRequest:
     request_id: str = ""
     frame_id: int = 0
     transport_deadline_s: float | None = None  # seconds left by the transport (gRPC deadline); None = none
+    call_id: str = ""  # the transport's id of this call (error bodies, logs); not the client's request_id
 
 
 # ---------------------------------------------------------------------------------------------- response

@@ -64,7 +64,8 @@ def test_service_table_maps_onto_client_classes():
         by_http = E.error_class_for_http(m.http_status)
         by_grpc = E.error_class_for_grpc(m.code_name, {"crt6d-reason": m.reason})
         assert by_http is by_grpc, (svc_cls.__name__, by_http, by_grpc)
-        assert by_http.http_status == m.http_status or m.http_status in (400, 500)
+        # 415 / 422 share InvalidArgument (400), 405 shares Unimplemented (501)
+        assert by_http.http_status == m.http_status or m.http_status in (400, 405, 415, 422, 500)
 
 
 def test_error_bodies():
