@@ -50,8 +50,10 @@ __all__ = [
     "average_recalls",
 ]
 
-MSSD_THRESHOLDS = tuple(np.round(np.arange(0.05, 0.51, 0.05), 2).tolist())  # x diameter
-MSPD_THRESHOLDS = tuple(float(x) for x in range(5, 51, 5))  # px at a 640-wide image
+# The toolkit's values exactly (np.arange, so 0.15 is 0.15000000000000002): a threshold is compared
+# with ``<`` and an error that lands on a rounded threshold would otherwise be decided differently.
+MSSD_THRESHOLDS = tuple(float(x) for x in np.arange(0.05, 0.51, 0.05))  # x diameter
+MSPD_THRESHOLDS = tuple(float(x) for x in np.arange(5, 51, 5))  # px at a 640-wide image
 VSD_TAUS = MSSD_THRESHOLDS  # x diameter
 VSD_THRESHOLDS = MSSD_THRESHOLDS
 VSD_DELTA = 15.0  # mm
@@ -219,7 +221,8 @@ def recall(groups: Sequence[MatchGroup], name: str, threshold: float, tau_index:
 
 
 def _ar(groups, name, settings) -> dict:
-    """Mean recall over threshold settings [(threshold, tau_index, relative)], overall and per object."""
+    """Mean recall over threshold settings [(threshold, tau_index, relative)], overall and per object;
+    ``per_setting`` = the pooled recall of every setting, in the order given."""
     overall, per_obj = [], defaultdict(list)
     for th, tau_i, rel in settings:
         hits, totals = recall(groups, name, th, tau_i, rel)
@@ -229,7 +232,8 @@ def _ar(groups, name, settings) -> dict:
             if tot:
                 per_obj[o].append(hits.get(o, 0) / tot)
     return {"overall": float(np.mean(overall)) if overall else 0.0,
-            "per_object": {o: float(np.mean(v)) for o, v in sorted(per_obj.items())}}
+            "per_object": {o: float(np.mean(v)) for o, v in sorted(per_obj.items())},
+            "per_setting": [float(r) for r in overall]}
 
 
 def average_recalls(
@@ -239,8 +243,9 @@ def average_recalls(
     vsd_thresholds: Sequence[float] = VSD_THRESHOLDS,
     n_taus: int | None = None,
 ) -> dict[str, dict]:
-    """``{"mssd"|"mspd"|"vsd": {"overall": AR, "per_object": {obj_id: AR}}, "ar": {...}}`` in [0, 1]
-    for every error type present in the groups. "ar" (the BOP score, mean of the three) is only
+    """``{"mssd"|"mspd"|"vsd": {"overall": AR, "per_object": {obj_id: AR}, "per_setting": [recall]},
+    "ar": {...}}`` in [0, 1] for every error type present in the groups (``per_setting`` follows the
+    thresholds given; for VSD tau-major: every threshold of tau 0, then of tau 1, ...). "ar" (the BOP score, mean of the three) is only
     given when all three are present; the per-object AR is likewise the mean of the per-object ARs.
     ``n_taus`` defaults to the VSD error's last dimension."""
     names = set()

@@ -158,7 +158,8 @@ def symmetry_transformations(model_info: Mapping, max_sym_disc_step: float = 0.0
       (``t = offset - R offset``), ``n = ceil(pi / max_sym_disc_step)``. ``max_sym_disc_step`` is the
       largest displacement of a surface point between two neighbouring steps *relative to the object
       diameter* (a point at radius d/2 moves (d/2) * 2pi/n <= step * d), so BOP's 0.01 gives n = 315
-      steps of ~0.02 rad. Unlike the toolkit we keep step 0 (the identity) so the set always contains it.
+      steps of ~0.02 rad. Step 0 (the identity) is kept, as the current toolkit does (some older
+      toolkit versions started at step 1; that only matters for objects with continuous symmetries).
     - combined: every continuous step composed after every discrete symmetry.
     """
     disc = [np.eye(4)]

@@ -80,34 +80,92 @@ def write_results(path: str | os.PathLike, estimates: Iterable[Estimate], valida
     return path
 
 
-def read_results(path: str | os.PathLike, validate_name: bool = False) -> list[Estimate]:
-    """Read a BOP'19 results CSV (header required, ``time`` column optional -> -1)."""
+_INT_FIELDS = ("scene_id", "im_id", "obj_id")
+
+
+def _parse_row(path, lineno: int, parts: list[str], cols: list[str]) -> Estimate:
+    """One data row -> Estimate; ValueError naming the file, line and field when a value is bad."""
+    where = f"{path}:{lineno}"
+    row = dict(zip(cols, parts))
+    vals = {}
+    for name in _INT_FIELDS:
+        v = row[name].strip()
+        try:
+            vals[name] = int(v)
+        except ValueError:
+            raise ValueError(f"{where}: field {name!r} must be an integer, got {v!r}") from None
+        if vals[name] < 0:
+            raise ValueError(f"{where}: field {name!r} must be >= 0, got {v!r}")
+    try:
+        score = float(row["score"])
+    except ValueError:
+        raise ValueError(f"{where}: field 'score' must be a number, got {row['score'].strip()!r}") from None
+    if not np.isfinite(score):
+        raise ValueError(f"{where}: field 'score' must be finite, got {row['score'].strip()!r}")
+    arrays = {}
+    for name, n, unit in (("R", 9, "row-major rotation values"), ("t", 3, "translation values in mm")):
+        text = row[name].strip()
+        try:
+            a = np.array([float(v) for v in text.split()], dtype=np.float64)
+        except ValueError:
+            raise ValueError(f"{where}: field {name!r} must be {n} {unit} separated by spaces, got {text!r}") from None
+        if a.size != n:
+            raise ValueError(f"{where}: field {name!r} must be {n} {unit} separated by spaces, got {a.size} values")
+        if not np.isfinite(a).all():
+            raise ValueError(f"{where}: field {name!r} has a value that is not finite ({text!r})")
+        arrays[name] = a
+    R = arrays["R"].reshape(3, 3)
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-2) or np.linalg.det(R) < 0:
+        raise ValueError(f"{where}: field 'R' is not a rotation matrix (R R^T != I or det < 0): {row['R'].strip()!r}")
+    time = -1.0
+    if "time" in row:
+        try:
+            time = float(row["time"])
+        except ValueError:
+            raise ValueError(f"{where}: field 'time' must be a number (seconds, -1 if unknown), "
+                             f"got {row['time'].strip()!r}") from None
+    return Estimate(scene_id=vals["scene_id"], im_id=vals["im_id"], obj_id=vals["obj_id"], score=score,
+                    R=R, t=arrays["t"], time=time)
+
+
+def read_results(path: str | os.PathLike, validate_name: bool = False, check_times: bool = False) -> list[Estimate]:
+    """Read a BOP'19 results CSV (header required, ``time`` column optional -> -1).
+
+    Every row is checked: the column count, integer ids, a finite score, 9 values that form a rotation
+    (R R^T = I to 1e-2, det > 0) and 3 translation values; a bad row raises ValueError naming the
+    file, the line and the field. ``check_times``: the rows of one image must carry the same time (to 1 ms, as the
+    BOP toolkit requires), unless it is unknown (negative)."""
     path = Path(path)
     if validate_name:
         parse_result_filename(path)
     out = []
-    with open(path, encoding="utf-8") as f:
+    first_line: dict[tuple[int, int], tuple[int, float]] = {}
+    with open(path, encoding="utf-8-sig") as f:
         header = f.readline().strip().replace(" ", "")
+        if not header:
+            raise ValueError(f"{path}: empty file; a BOP results CSV starts with the header {HEADER}")
         cols = header.split(",")
         need = ["scene_id", "im_id", "obj_id", "score", "R", "t"]
-        if cols[: len(need)] != need:
-            raise ValueError(f"{path}: header must start with {','.join(need)}, got {header!r}")
-        has_time = len(cols) > 6 and cols[6] == "time"
+        if cols[: len(need)] != need or cols[len(need):] not in ([], ["time"]):
+            raise ValueError(f"{path}:1: header must be {HEADER} (time optional), got {header!r}")
         for lineno, line in enumerate(f, start=2):
             line = line.strip()
             if not line:
                 continue
             parts = line.split(",")
-            if len(parts) < 6:
-                raise ValueError(f"{path}:{lineno}: expected {len(cols)} columns, got {len(parts)}")
-            R = np.array([float(v) for v in parts[4].split()], dtype=np.float64)
-            t = np.array([float(v) for v in parts[5].split()], dtype=np.float64)
-            if R.size != 9 or t.size != 3:
-                raise ValueError(f"{path}:{lineno}: R needs 9 values and t 3 (got {R.size}, {t.size})")
-            out.append(Estimate(
-                scene_id=int(parts[0]), im_id=int(parts[1]), obj_id=int(parts[2]), score=float(parts[3]),
-                R=R.reshape(3, 3), t=t, time=float(parts[6]) if has_time and len(parts) > 6 else -1.0,
-            ))
+            if len(parts) != len(cols):
+                raise ValueError(f"{path}:{lineno}: expected {len(cols)} comma-separated fields "
+                                 f"({','.join(cols)}), got {len(parts)}")
+            e = _parse_row(path, lineno, parts, cols)
+            k = (e.scene_id, e.im_id)
+            if check_times and e.time >= 0:
+                if k in first_line and abs(first_line[k][1] - e.time) > 1e-3:
+                    raise ValueError(
+                        f"{path}:{lineno}: field 'time' is {e.time:g} but line {first_line[k][0]} gives "
+                        f"{first_line[k][1]:g} for the same image (scene {k[0]}, image {k[1]}); BOP wants "
+                        "one time per image on all its rows")
+                first_line.setdefault(k, (lineno, e.time))
+            out.append(e)
     return out
 
 

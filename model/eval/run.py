@@ -21,9 +21,13 @@ All numbers are percentages. Boxes: ``--boxes gt`` crops every valid target GT i
 best-scored detections). The JSON summary records which. Crop box = ``square_box(bbox, 1.2)``.
 
 Targets: ``test_targets_bop19.json`` of the split (or its dataset root) when present, else built from
-the GT like BOP does (instances with visib_fract >= 0.1). Object data (ids, diameters, model points,
-symmetries) come from the checkpoint; continuous symmetries are re-discretised at BOP's step from the
-raw annotations it stores. ``--models DIR`` uses a BOP models folder (vertices, models_info) instead.
+the GT like BOP does (instances with visib_fract >= 0.1). Object data for the metrics (points,
+diameters, symmetries) are what the BOP toolkit scores with: the vertices of the dataset's
+``models_eval/`` (else ``models/``) and their models_info.json, when those hold the checkpoint's
+objects (diameters within 2%); else the checkpoint's surface samples, with continuous symmetries
+re-discretised at BOP's step from the raw annotations it stores. ``--models DIR`` names the BOP
+models folder to use. The BOP scores come from the same code as ``crt6d score``
+(:func:`bop_errors`, :func:`scoring.bop_scores`), so the CSV this writes scores the same there.
 
 The results CSV holds the final iteration (``--csv-per-iteration`` adds one file per iteration);
 ``time`` is this process's pose-estimation time per image (crop + network share, no detector, no IO).
@@ -171,6 +175,42 @@ def objects_from_checkpoint(objects) -> dict[int, ObjectData]:
         out[int(oid)] = ObjectData(int(oid), objects.names[i], float(objects.diameters[i]),
                                    np.asarray(objects.model_points[i], np.float64), syms)
     return out
+
+
+def eval_models_dir(ds) -> Path | None:
+    """The models the BOP toolkit scores with: the dataset's ``models_eval/`` (decimated meshes) when it
+    has a models_info.json and meshes, else the folder :meth:`BopDataset.models_dir` finds."""
+    for cand in (ds.dataset_root / "models_eval", ds.split_root / "models_eval"):
+        if (cand / "models_info.json").is_file() and any(cand.glob("obj_*.ply")):
+            return cand
+    return ds.models_dir()
+
+
+def scoring_objects(ds, obj_ids: Sequence[int], models: Path | None = None,
+                    fallback: dict[int, ObjectData] | None = None) -> tuple[dict[int, ObjectData], str]:
+    """Object data for the metrics, as the BOP toolkit takes it: the vertices of ``models`` (when
+    given) or of the dataset's evaluation models (:func:`eval_models_dir`), diameters and symmetries
+    from their models_info.json. The dataset's models are used only if they hold every object with a
+    diameter within 2% of ``fallback``'s (then they are the same objects); otherwise ``fallback``
+    (e.g. the checkpoint's surface samples) is returned. Returns (objects, source)."""
+    if models is not None:
+        return objects_from_bop_models(Path(models), obj_ids), f"BOP models {models}"
+    d = eval_models_dir(ds)
+    why = "no models folder in the dataset"
+    if d is not None:
+        try:
+            objs = objects_from_bop_models(d, obj_ids)
+        except (KeyError, FileNotFoundError, ValueError) as e:
+            why = f"{d}: {e}"
+        else:
+            if fallback is None or all(
+                    o in fallback and abs(ob.diameter - fallback[o].diameter) <= 0.02 * fallback[o].diameter
+                    for o, ob in objs.items()):
+                return objs, f"BOP models {d}"
+            why = f"{d}: objects/diameters do not match the checkpoint"
+    if fallback is None:
+        raise FileNotFoundError(f"no BOP models for the metrics ({why}); pass --models DIR")
+    return fallback, f"checkpoint ({why})"
 
 
 def objects_from_bop_models(models_dir: Path, obj_ids: Sequence[int]) -> dict[int, ObjectData]:
@@ -332,17 +372,17 @@ class DepthRenderer:
         self._uploaded.clear()
 
 
-def vsd_meshes(cfg: "EvalConfig", ds, objs: dict[int, "ObjectData"]) -> tuple[dict | None, str]:
-    """Meshes for the VSD renderer: ``--models``, else the dataset's own models folder, else the
-    built-in procedural set — each only if it has every object with a diameter within 2% of the
-    checkpoint's (so the rendered model is the evaluated one). Returns (meshes | None, source/reason)."""
+def vsd_meshes(models: Path | None, ds, objs: dict[int, "ObjectData"]) -> tuple[dict | None, str]:
+    """Meshes for the VSD renderer: ``models`` (--models), else the dataset's evaluation models, else
+    its models folder, else the built-in procedural set — each only if it has every object with a
+    diameter within 2% of the scored objects' (so the rendered model is the evaluated one).
+    Returns (meshes | None, source/reason)."""
     from crt6d.model.data.mesh import read_ply
 
     cands = []
-    if cfg.models is not None:
-        cands.append(("models", Path(cfg.models)))
-    d = ds.models_dir()
-    if d is not None:
+    if models is not None:
+        cands.append(("models", Path(models)))
+    for d in dict.fromkeys(x for x in (eval_models_dir(ds), ds.models_dir()) if x is not None):
         cands.append(("dataset models", d))
     cands.append(("procedural", None))
     why = []
@@ -368,6 +408,107 @@ def vsd_meshes(cfg: "EvalConfig", ds, objs: dict[int, "ObjectData"]) -> tuple[di
     return None, "no meshes for the depth renderer (" + "; ".join(why) + ")"
 
 
+@dataclass
+class SplitTargets:
+    """The targets of a split and their GT: ``targets`` (restricted to images present and to
+    ``obj_ids``), ``images`` {(scene, im): BopImage}, ``gts`` (every GT instance of a target object
+    in a target image), ``by_key`` {(scene, im, obj): [GtPose]}, ``groups_gt`` (the valid GT per
+    key, BOP'19: inst_count most visible), ``valid`` {(scene, im, gt_id): bool}."""
+
+    targets: list[Target]
+    source: str
+    images: dict
+    gts: list[GtPose]
+    by_key: dict
+    groups_gt: dict
+    valid: dict
+    skipped_objects: list[int]
+
+
+def split_targets(ds, obj_ids, targets_path: Path | None = None, max_images: int | None = None,
+                  strict: bool = False) -> SplitTargets:
+    """Targets from ``targets_path``, else the split's test_targets_bop19.json, else built from the
+    GT like BOP does (visib_fract >= 0.1). Targets of objects not in ``obj_ids`` are skipped (listed
+    in ``skipped_objects``); with ``strict`` they, and targets naming images the split lacks, raise
+    ValueError instead of being dropped (a score must cover every target, as the toolkit's does)."""
+    known = set(int(o) for o in obj_ids)
+    all_gts = [GtPose(im.scene_id, im.im_id, inst.gt_id, inst.obj_id, inst.R, inst.t, inst.visib_fract)
+               for im in ds for inst in im.instances]
+    tpath = Path(targets_path) if targets_path is not None else ds.test_targets_path()
+    if tpath is not None:
+        targets = [Target(t.scene_id, t.im_id, t.obj_id, t.inst_count) for t in ds.test_targets(tpath)]
+        source = str(tpath)
+    else:
+        targets = bop_ar.targets_from_gt(all_gts, 0.1)
+        source = "ground truth (visib_fract >= 0.1)"
+    have = {im.key for im in ds}
+    skipped = sorted({t.obj_id for t in targets if t.obj_id not in known})
+    if strict:
+        missing = sorted({(t.scene_id, t.im_id) for t in targets if (t.scene_id, t.im_id) not in have})
+        if missing:
+            raise ValueError(f"{source}: {len(missing)} target images are not in {ds.split_root} "
+                             f"(first: scene {missing[0][0]} image {missing[0][1]})")
+        if skipped:
+            raise ValueError(f"{source}: targets name objects {skipped} that the models do not have")
+    targets = [t for t in targets if (t.scene_id, t.im_id) in have and t.obj_id in known]
+    image_keys = sorted({(t.scene_id, t.im_id) for t in targets})
+    if max_images is not None:
+        keep = set(image_keys[:max_images])
+        targets = [t for t in targets if (t.scene_id, t.im_id) in keep]
+        image_keys = sorted(keep)
+    images = {k: ds.image(*k) for k in image_keys}
+    tset = {(t.scene_id, t.im_id, t.obj_id): t for t in targets}
+    gts = [g for g in all_gts if (g.scene_id, g.im_id, g.obj_id) in tset]
+    by_key = defaultdict(list)
+    for g in gts:
+        by_key[(g.scene_id, g.im_id, g.obj_id)].append(g)
+    valid, groups_gt = {}, {}
+    for k, gl in by_key.items():
+        gl = sorted(gl, key=lambda g: g.gt_id)
+        mask = bop_ar.valid_gt_mask(gl, tset[k].inst_count)
+        groups_gt[k] = [g for g, m in zip(gl, mask) if m]
+        for g, m in zip(gl, mask):
+            valid[(g.scene_id, g.im_id, g.gt_id)] = bool(m)
+    return SplitTargets(targets, source, images, gts, by_key, groups_gt, valid, skipped)
+
+
+def bop_errors(requests, preds: Predictions, st: SplitTargets, objs: dict[int, ObjectData], ds,
+               vsd: str = "auto", models: Path | None = None, progress: bool = False) -> tuple[dict, dict]:
+    """:func:`scoring.bop_pair_errors` of every request, with VSD when ``vsd`` is "auto", every image
+    has depth and a depth renderer works here. Returns (errors, the summary's "ar_vsd" block)."""
+    has_depth = bool(st.images) and all(im.depth_path is not None for im in st.images.values())
+    renderer, reason, source = None, "", None
+    if vsd == "off":
+        reason = "disabled (--no-vsd)"
+    elif not has_depth:
+        reason = "the split has no depth images"
+    else:
+        meshes, msg = vsd_meshes(models, ds, objs)
+        if meshes is None:
+            reason = msg
+        else:
+            try:
+                renderer = DepthRenderer(meshes)
+                source = msg
+            except Exception as e:  # noqa: BLE001 - no GL here: report, do not fail the evaluation
+                reason = f"depth renderer unavailable ({type(e).__name__}: {e})"
+    try:
+        errors = bop_pair_errors(requests, preds, st.by_key, objs, st.images, renderer, progress=progress)
+    except Exception as e:  # noqa: BLE001 - e.g. a GL failure at the first render: retry without VSD
+        if renderer is None:
+            raise
+        reason = f"depth rendering failed ({type(e).__name__}: {e})"
+        renderer.release()
+        renderer = None
+        errors = bop_pair_errors(requests, preds, st.by_key, objs, st.images, None, progress=progress)
+    finally:
+        if renderer is not None:
+            renderer.release()
+    info = {"available": renderer is not None, "reason": reason or None, "meshes": source,
+            "delta_mm": bop_ar.VSD_DELTA, "taus": list(bop_ar.VSD_TAUS)}
+    return errors, info
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="crt6d eval", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -387,7 +528,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None,
                    help="BOP results CSV of the final iteration; name METHOD_DATASET-SPLIT.csv (warns otherwise)")
     p.add_argument("--csv-per-iteration", action="store_true", help="also write one results CSV per iteration")
-    p.add_argument("--models", type=Path, default=None, help="use a BOP models folder for the metrics instead of the checkpoint's")
+    p.add_argument("--models", type=Path, default=None,
+                   help="BOP models folder for the metrics (default: the dataset's models_eval when it has the "
+                        "checkpoint's objects, else the checkpoint's points)")
     p.add_argument("--max-images", type=int, default=None, help="evaluate only the first N target images")
     p.add_argument("--no-vsd", action="store_true", help="skip AR_VSD even when depth exists")
     p.add_argument("--json", action="store_true", help="print the JSON summary to stdout (else a table)")
@@ -419,40 +562,11 @@ def evaluate(cfg: EvalConfig, log=print) -> dict:
     objects = loaded.objects
     known = set(int(o) for o in objects.obj_ids)
 
-    # targets: the BOP file when present (restricted to images we have), else from the GT
-    all_gts = [GtPose(im.scene_id, im.im_id, inst.gt_id, inst.obj_id, inst.R, inst.t, inst.visib_fract)
-               for im in ds for inst in im.instances]
-    tpath = ds.test_targets_path()
-    if tpath is not None:
-        targets = [Target(t.scene_id, t.im_id, t.obj_id, t.inst_count) for t in ds.test_targets(tpath)]
-        targets_source = str(tpath)
-    else:
-        targets = bop_ar.targets_from_gt(all_gts, 0.1)
-        targets_source = "ground truth (visib_fract >= 0.1)"
-    have = {im.key for im in ds}
-    skipped_objects = sorted({t.obj_id for t in targets if t.obj_id not in known})
-    targets = [t for t in targets if (t.scene_id, t.im_id) in have and t.obj_id in known]
-    image_keys = sorted({(t.scene_id, t.im_id) for t in targets})
-    if cfg.max_images is not None:
-        image_keys = image_keys[: cfg.max_images]
-        keep = set(image_keys)
-        targets = [t for t in targets if (t.scene_id, t.im_id) in keep]
-    images = {k: ds.image(*k) for k in image_keys}
-    tset = {(t.scene_id, t.im_id, t.obj_id): t for t in targets}
-    gts = [g for g in all_gts if (g.scene_id, g.im_id, g.obj_id) in tset]
-
+    # targets (the BOP file when present, restricted to images we have, else from the GT) and the
     # valid GT per target (BOP'19: inst_count most visible); by_key holds all GT of target objects
-    by_key = defaultdict(list)
-    for g in gts:
-        by_key[(g.scene_id, g.im_id, g.obj_id)].append(g)
-    valid = {}
-    groups_gt = {}
-    for k, gl in by_key.items():
-        gl = sorted(gl, key=lambda g: g.gt_id)
-        mask = bop_ar.valid_gt_mask(gl, tset[k].inst_count)
-        groups_gt[k] = [g for g, m in zip(gl, mask) if m]
-        for g, m in zip(gl, mask):
-            valid[(g.scene_id, g.im_id, g.gt_id)] = bool(m)
+    st = split_targets(ds, known, None, cfg.max_images)
+    targets, images, gts, by_key, groups_gt, valid = st.targets, st.images, st.gts, st.by_key, st.groups_gt, st.valid
+    image_keys = sorted(images)
 
     # boxes
     if cfg.boxes == "gt":
@@ -472,13 +586,9 @@ def evaluate(cfg: EvalConfig, log=print) -> dict:
         boxes_info = {"source": "detections", "file": str(cfg.boxes), "n_detections_in_file": len(dets),
                       "selection": "per target, the inst_count best-scored detections", "scale": 1.2}
 
-    # objects for the metrics
-    if cfg.models is not None:
-        objs = objects_from_bop_models(cfg.models, sorted(known))
-        objects_source = f"BOP models {cfg.models}"
-    else:
-        objs = objects_from_checkpoint(objects)
-        objects_source = "checkpoint"
+    # objects for the metrics: the models the BOP toolkit reads (--models, else the dataset's
+    # models_eval) when they are the checkpoint's objects, else the checkpoint's own points
+    objs, objects_source = scoring_objects(ds, sorted(known), cfg.models, objects_from_checkpoint(objects))
 
     # network
     log(f"eval: {len(images)} images, {len(targets)} targets, {len(requests)} crops, device {cfg.device}")
@@ -487,35 +597,7 @@ def evaluate(cfg: EvalConfig, log=print) -> dict:
     image_time = {k: preds.image_time.get(k, 0.0) for k in image_keys}
 
     # BOP errors of every (request, GT) pair for all iterations; VSD only with depth + a renderer
-    has_depth = bool(images) and all(im.depth_path is not None for im in images.values())
-    renderer, vsd_reason, vsd_source = None, "", None
-    if cfg.vsd == "off":
-        vsd_reason = "disabled (--no-vsd)"
-    elif not has_depth:
-        vsd_reason = "the split has no depth images"
-    else:
-        meshes, msg = vsd_meshes(cfg, ds, objs)
-        if meshes is None:
-            vsd_reason = msg
-        else:
-            try:
-                renderer = DepthRenderer(meshes)
-                vsd_source = msg
-            except Exception as e:  # noqa: BLE001 - no GL here: report, do not fail the evaluation
-                vsd_reason = f"depth renderer unavailable ({type(e).__name__}: {e})"
-    try:
-        pair_err = bop_pair_errors(requests, preds, by_key, objs, images, renderer,
-                                   progress=cfg.progress)
-    except Exception as e:  # noqa: BLE001 - e.g. a GL failure at the first render: retry without VSD
-        if renderer is None:
-            raise
-        vsd_reason = f"depth rendering failed ({type(e).__name__}: {e})"
-        renderer = None
-        pair_err = bop_pair_errors(requests, preds, by_key, objs, images, None, progress=cfg.progress)
-    finally:
-        if renderer is not None:
-            renderer.release()
-    with_vsd = renderer is not None
+    pair_err, vsd_info = bop_errors(requests, preds, st, objs, ds, cfg.vsd, cfg.models, cfg.progress)
 
     per_iter = {}
     csv_paths = {}
@@ -535,7 +617,8 @@ def evaluate(cfg: EvalConfig, log=print) -> dict:
         for o in sorted(set(add_m["per_object"]) | set(bop_m["per_object"])):
             per_object[str(o)] = {"name": objs[o].name, **add_m["per_object"].get(o, {}), **bop_m["per_object"].get(o, {})}
         per_iter[str(it)] = {"overall": {**add_m["overall"], **bop_m["overall"]},
-                             "mean_over_objects": add_m["mean_over_objects"], "per_object": per_object}
+                             "mean_over_objects": add_m["mean_over_objects"], "per_object": per_object,
+                             "bop_recall_per_threshold": bop_m["per_threshold"]}
         final = it == n_iters - 1
         if cfg.out is not None and cfg.csv_per_iteration:
             path = _iteration_csv_path(cfg.out, it)
@@ -552,16 +635,15 @@ def evaluate(cfg: EvalConfig, log=print) -> dict:
         "split": cfg.split,
         "device": cfg.device,
         "boxes": boxes_info,
-        "targets": {"source": targets_source, "n_targets": len(targets),
+        "targets": {"source": st.source, "n_targets": len(targets),
                     "n_valid_gt": sum(len(v) for v in groups_gt.values()),
-                    "skipped_objects_not_in_checkpoint": skipped_objects},
+                    "skipped_objects_not_in_checkpoint": st.skipped_objects},
         "n_images": len(images),
         "n_estimates": len(requests),
         "objects_source": objects_source,
         "iterations": per_iter,
         "final_iteration": n_iters - 1,
-        "ar_vsd": {"available": with_vsd, "reason": vsd_reason or None, "meshes": vsd_source,
-                   "delta_mm": bop_ar.VSD_DELTA, "taus": list(bop_ar.VSD_TAUS)},
+        "ar_vsd": vsd_info,
         "results_csv": csv_paths,
         "time_per_image_s": {"mean": round(float(np.mean(times)), 6) if times else None,
                              "note": "crop + network share per image; no detector, no image decoding"},

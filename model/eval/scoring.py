@@ -1,7 +1,8 @@
 """Scoring of pose estimates against ground truth for ``crt6d eval``: pairing estimates with GT
 targets, the ADD-type metrics (ADD(-S)@k, AUC of ADD(-S) up to 10 cm, n deg n cm; overall, mean over
-objects, per object), and the per-estimate BOP errors (MSSD, MSPD, VSD) turned into average recalls.
-Pure functions of their inputs; the definitions are in :mod:`metrics` and :mod:`bop_ar`."""
+objects, per object), and the per-estimate BOP errors (MSSD, MSPD, ADD(-S), VSD, with the BOP
+toolkit's shortcuts) turned into average recalls (:func:`bop_scores`, shared by ``crt6d eval`` and
+``crt6d score``). Pure functions of their inputs; the definitions are in :mod:`metrics` and :mod:`bop_ar`."""
 
 from __future__ import annotations
 
@@ -88,19 +89,35 @@ def add_type_metrics(pairs, objs: "dict[int, ObjectData]") -> dict:
     return {"overall": overall, "mean_over_objects": mean, "per_object": per}
 
 
-def _spheres_overlap_2d(t_e, t_g, radius: float, K) -> bool:
-    """Whether the projections of the object's bounding spheres in the two poses may overlap (the BOP
-    toolkit's shortcut: if the silhouettes cannot overlap, V_e n V_g is empty and VSD = 1 without
-    rendering). The disc radius f r / z underestimates an off-axis sphere's image, so the test keeps a
-    1.5x margin (it only decides whether to render, never the error); a sphere reaching z <= r counts
-    as overlapping."""
+def spheres_may_overlap(t_e, t_g, radius: float) -> bool:
+    """The BOP toolkit's approximate test of whether the images of the object's bounding spheres
+    (``radius`` = diameter / 2) in two poses overlap (misc.overlapping_sphere_projections): the centres
+    projected to the normalised image plane (x/z, y/z) must be closer than ``radius (1/z_e + 1/z_g)``;
+    a centre at z = 0 never overlaps. Where they do not, the toolkit sets VSD = 1 for every tau without
+    rendering. That is part of what its score is, so it is followed here as is."""
     t_e, t_g = np.asarray(t_e, float).reshape(3), np.asarray(t_g, float).reshape(3)
-    if t_e[2] <= radius or t_g[2] <= radius:
-        return True
-    f = float(np.asarray(K)[0, 0])
-    pe, pg = t_e[:2] / t_e[2] * f, t_g[:2] / t_g[2] * f
-    re_, rg_ = f * radius / t_e[2], f * radius / t_g[2]
-    return bool(np.linalg.norm(pe - pg) < (re_ + rg_) * 1.5)
+    if t_e[2] == 0 or t_g[2] == 0:
+        return False
+    dist = float(np.linalg.norm(t_e[:2] / t_e[2] - t_g[:2] / t_g[2]))
+    return dist < radius * (1.0 / t_e[2] + 1.0 / t_g[2])
+
+
+def bop_pose_errors(R, t, g: GtPose, ob: "ObjectData", K, width: float) -> dict[str, float]:
+    """The toolkit's errors of one estimate (R, t) against one GT (eval_calc_errors.py), on the
+    object's evaluation points (``ob.points``: the models_eval vertices when scoring as BOP does):
+
+    - ``mssd`` (mm) and ``ad`` (mm; ADD-S for symmetric objects, ADD otherwise) are ``inf`` when the
+      centres are at least one diameter apart (``||t - t_gt|| >= diameter``: the toolkit's
+      bounding-sphere shortcut; no threshold of either score reaches that far);
+    - ``mspd`` (px) is never cut short and is multiplied by ``640 / width`` (BOP'19 thresholds are
+      5..50 px at a 640-pixel-wide image).
+    """
+    far = float(np.linalg.norm(np.asarray(t, float).reshape(3) - np.asarray(g.t, float).reshape(3))) >= ob.diameter
+    return {
+        "mssd": math.inf if far else metrics.mssd(R, t, g.R, g.t, ob.points, ob.symmetries),
+        "mspd": metrics.mspd(R, t, g.R, g.t, K, ob.points, ob.symmetries) * 640.0 / float(width),
+        "ad": math.inf if far else metrics.add_s_auto(R, t, g.R, g.t, ob.points, ob.symmetric),
+    }
 
 
 class IndexedEstimate(Estimate):
@@ -114,9 +131,10 @@ class IndexedEstimate(Estimate):
 def bop_pair_errors(requests: "Sequence[CropRequest]", preds: "Predictions", gts_by_key: dict,
                     objs: dict[int, "ObjectData"], images: dict, renderer: "DepthRenderer | None",
                     taus=bop_ar.VSD_TAUS, delta=bop_ar.VSD_DELTA, progress: bool = False) -> dict:
-    """BOP errors of every request vs every GT of its object in its image, for ALL iterations at once
-    (image by image: the depth image is read and each GT rendered once):
-    ``{(request index, gt_id): {"mssd": [T] mm, "mspd": [T] px x 640/width, "vsd": [T, n_tau]}}``."""
+    """BOP errors (:func:`bop_pose_errors`, VSD with a renderer) of every request vs every GT of its
+    object in its image, for ALL iterations at once (image by image: the depth image is read and each
+    GT rendered once): ``{(request index, gt_id): {"mssd": [T] mm, "mspd": [T] px x 640/width,
+    "ad": [T] mm, "vsd": [T, n_tau]}}``. ``crt6d eval`` and ``crt6d score`` both get their errors here."""
     T = preds.R.shape[1]
     by_image = defaultdict(list)
     for i, r in enumerate(requests):
@@ -141,14 +159,14 @@ def bop_pair_errors(requests: "Sequence[CropRequest]", preds: "Predictions", gts
             ob = objs[r.obj_id]
             render = renderer(r.obj_id, im.K, width, height) if renderer is not None else None
             for g in gts_by_key.get((r.scene_id, r.im_id, r.obj_id), []):
-                e = {"mssd": [], "mspd": [], **({"vsd": []} if render else {})}
+                e = {"mssd": [], "mspd": [], "ad": [], **({"vsd": []} if render else {})}
                 for k in range(T):
                     R, t = preds.R[i, k], preds.t[i, k]
-                    e["mssd"].append(metrics.mssd(R, t, g.R, g.t, ob.points, ob.symmetries))
-                    e["mspd"].append(metrics.mspd(R, t, g.R, g.t, im.K, ob.points, ob.symmetries) * 640.0 / width)
+                    for n, v in bop_pose_errors(R, t, g, ob, im.K, width).items():
+                        e[n].append(v)
                     if render is None:
                         continue
-                    if not _spheres_overlap_2d(t, g.t, ob.diameter / 2, im.K):
+                    if not spheres_may_overlap(t, g.t, ob.diameter / 2):
                         e["vsd"].append([1.0] * len(taus))
                         continue
                     if g.gt_id not in gt_depth:
@@ -160,19 +178,70 @@ def bop_pair_errors(requests: "Sequence[CropRequest]", preds: "Predictions", gts
     return out
 
 
-def bop_metrics(estimates, gts, targets, objs, error_fn) -> dict:
-    """AR_MSSD / AR_MSPD (/ AR_VSD, AR) in percent, overall and per object."""
+ADD_RECALL_FACTORS = (0.02, 0.05, 0.1)  # x diameter, the toolkit's "ad" thresholds
+
+
+def _label(x: float) -> str:
+    return f"{x:g}"
+
+
+def bop_scores(estimates, gts, targets, objs: "dict[int, ObjectData]", error_fn) -> dict:
+    """The BOP'19 scores of a set of estimates as the toolkit reports them, fractions in [0, 1]: the one
+    scoring path of ``crt6d eval`` (per iteration) and ``crt6d score``.
+
+    ``error_fn(est, gt)`` gives the pair's errors (from :func:`bop_pair_errors`). Returns
+    ``{"ar_mssd", "ar_mspd", "recall_mssd": {"0.05": r, ..}, "recall_mspd": {"5": r, ..},
+    "recall_add_s": {"0.02": r, "0.05": r, "0.1": r}`` (the toolkit's "ad": ADD(-S) < k x diameter, BOP
+    matching),
+    ``"per_object": {obj_id: {"ar_mssd", "ar_mspd", "recall_add_s_0.1d", ...}}, "n_valid_gt"}``, plus
+    ``"ar_vsd"``, ``"recall_vsd": {tau: {th: r}}`` and ``"ar"`` (mean of the three) with VSD errors.
+    """
     groups = bop_ar.build_groups(estimates, gts, targets, {o: ob.diameter for o, ob in objs.items()}, error_fn)
     ars = bop_ar.average_recalls(groups)
-    out: dict = {"overall": {}, "per_object": defaultdict(dict)}
+    out: dict = {}
+    per_obj: dict[int, dict] = defaultdict(dict)
     for name in ("mssd", "mspd", "vsd", "ar"):
-        if name not in ars:
-            continue
-        key = "ar" if name == "ar" else f"ar_{name}"
-        out["overall"][key] = _pct(ars[name]["overall"])
-        for o, v in ars[name]["per_object"].items():
-            out["per_object"][o][key] = _pct(v)
-    out["per_object"] = dict(sorted(out["per_object"].items()))
+        if name in ars:
+            key = "ar" if name == "ar" else f"ar_{name}"
+            out[key] = ars[name]["overall"]
+            for o, v in ars[name]["per_object"].items():
+                per_obj[o][key] = v
+    if "mssd" in ars:
+        out["recall_mssd"] = dict(zip(map(_label, bop_ar.MSSD_THRESHOLDS), ars["mssd"]["per_setting"]))
+    if "mspd" in ars:
+        out["recall_mspd"] = dict(zip(map(_label, bop_ar.MSPD_THRESHOLDS), ars["mspd"]["per_setting"]))
+    if "vsd" in ars:
+        n_th = len(bop_ar.VSD_THRESHOLDS)
+        r = ars["vsd"]["per_setting"]
+        out["recall_vsd"] = {_label(tau): dict(zip(map(_label, bop_ar.VSD_THRESHOLDS), r[i * n_th:(i + 1) * n_th]))
+                             for i, tau in enumerate(bop_ar.VSD_TAUS[: len(r) // n_th])}
+    if any("ad" in g.errors for g in groups):
+        out["recall_add_s"] = {}
+        for k in ADD_RECALL_FACTORS:
+            hits, totals = bop_ar.recall(groups, "ad", k, None, True)
+            n = sum(totals.values())
+            out["recall_add_s"][_label(k)] = sum(hits.values()) / n if n else 0.0
+            for o, tot in totals.items():
+                if tot:
+                    per_obj[o][f"recall_add_s_{_label(k)}d"] = hits.get(o, 0) / tot
+    out["per_object"] = dict(sorted(per_obj.items()))
+    out["n_valid_gt"] = int(sum(int(g.gt_valid.sum()) for g in groups))
+    return out
+
+
+def bop_metrics(estimates, gts, targets, objs, error_fn) -> dict:
+    """:func:`bop_scores` in percent for ``crt6d eval``'s summary: AR_MSSD / AR_MSPD (/ AR_VSD, AR)
+    overall and per object, and the recall at every threshold (``per_threshold``)."""
+    sc = bop_scores(estimates, gts, targets, objs, error_fn)
+    ar_keys = ("ar_mssd", "ar_mspd", "ar_vsd", "ar")
+    out: dict = {"overall": {k: _pct(sc[k]) for k in ar_keys if k in sc},
+                 "per_object": {o: {k: _pct(v[k]) for k in ar_keys if k in v} for o, v in sc["per_object"].items()},
+                 "per_threshold": {}}
+    for name in ("mssd", "mspd"):
+        if f"recall_{name}" in sc:
+            out["per_threshold"][name] = {th: _pct(r) for th, r in sc[f"recall_{name}"].items()}
+    if "recall_vsd" in sc:
+        out["per_threshold"]["vsd"] = {tau: {th: _pct(r) for th, r in d.items()} for tau, d in sc["recall_vsd"].items()}
     return out
 
 
