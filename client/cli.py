@@ -17,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "show": ("crt6d.model.data.show", "draw ground-truth boxes, axes and keypoints over an image"),
     "train": ("crt6d.model.train.loop", "train a CRT-6D model"),
     "eval": ("crt6d.model.eval.run", "evaluate a checkpoint on a BOP dataset, per refinement iteration"),
+    "score": ("crt6d.model.eval.score", "BOP'19 scores (AR, AR_MSSD, AR_MSPD, AR_VSD) of any BOP results CSV"),
     "serve": ("crt6d.service.main", "run the pose service (REST + gRPC)"),
     "predict": ("crt6d.client.predict", "send one image to a running server and draw the poses"),
     "stream": ("crt6d.client.stream", "stream frames to a running server over gRPC"),
