@@ -14,6 +14,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "info": ("crt6d.model.info", "print a preset's config, parameter count and GFLOPs per crop"),
     "bench-model": ("crt6d.model.bench", "benchmark the network offline (crops/s, stage shares)"),
     "synth": ("crt6d.model.data.synth", "render a synthetic BOP-format dataset"),
+    "synth-stats": ("crt6d.model.data.stats", "appearance statistics of object crops (renders vs photos)"),
     "show": ("crt6d.model.data.show", "draw ground-truth boxes, axes and keypoints over an image"),
     "train": ("crt6d.model.train.loop", "train a CRT-6D model"),
     "eval": ("crt6d.model.eval.run", "evaluate a checkpoint on a BOP dataset, per refinement iteration"),

@@ -17,7 +17,9 @@ when its projection leaves the image so that ``px_count_all`` and ``bbox_obj`` c
 part as BOP's ``calc_gt_info`` does.
 
 Lighting: ambient + up to 4 directional lights (Lambert + Blinn-Phong specular), per-draw albedo
-gain/bias, optional texture (planes) multiplied into the vertex colour.
+gain/bias, optional texture (planes) multiplied into the vertex colour. Vertex colours, textures and
+the background are 8-bit sRGB: they are linearised (x^2.2) before shading, so the RGB output is
+linear light; ``synth_sensor.apply_sensor`` applies the display encoding (gamma ~2.2).
 """
 
 from __future__ import annotations
@@ -53,7 +55,8 @@ void main() {
     v_pos = p.xyz;
     v_normal = mat3(u_mv) * in_normal;   // rotation only (rigid poses)
     float h = fract(sin(float(gl_VertexID) * 12.9898 + u_vseed * 78.233) * 43758.5453);
-    v_color = in_color * (1.0 + u_vjitter * (h - 0.5));
+    // 8-bit colours are sRGB-encoded: shade in linear light (the sensor model encodes again)
+    v_color = pow(in_color, vec3(2.2)) * (1.0 + u_vjitter * (h - 0.5));
     v_uv = in_uv;
     gl_Position = u_proj * p;
 }
@@ -93,7 +96,7 @@ float shadowed(vec3 N) {
 }
 void main() {
     vec3 albedo = v_color;
-    if (u_use_tex) albedo *= texture(u_tex, v_uv).rgb;
+    if (u_use_tex) albedo *= pow(texture(u_tex, v_uv).rgb, vec3(2.2));
     albedo = clamp(albedo * u_gain + u_bias, 0.0, 1.0);
     vec3 V = normalize(-v_pos);
     vec3 N = normalize(v_normal);
@@ -140,7 +143,7 @@ uniform vec3 u_gain;
 layout(location = 0) out vec4 f_color;
 layout(location = 1) out vec2 f_zid;
 void main() {
-    f_color = vec4(texture(u_tex, gl_FragCoord.xy / u_size).rgb * u_gain, 1.0);
+    f_color = vec4(pow(texture(u_tex, gl_FragCoord.xy / u_size).rgb, vec3(2.2)) * u_gain, 1.0);
     f_zid = vec2(0.0, 0.0);
 }
 """
@@ -238,7 +241,7 @@ class Lighting:
 
 @dataclasses.dataclass
 class RenderOutput:
-    """rgb [H,W,3] float32 linear (may exceed 1); depth [H,W] float32 mm (0 = nothing); inst [H,W] int32."""
+    """rgb [H,W,3] float32 linear light (may exceed 1); depth [H,W] float32 mm (0 = nothing); inst [H,W] int32."""
 
     rgb: np.ndarray
     depth: np.ndarray

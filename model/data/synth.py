@@ -2,6 +2,7 @@
 
     crt6d synth --out /work/data/synth --scenes 50 --images-per-scene 20 --seed 0          # procedural set
     crt6d synth --models ../shared/lmo/models --out /tmp/lmo_synth --scenes 2 --images-per-scene 4 --seed 1
+    crt6d synth --models ../shared/lmo/models --out /tmp/lmo_photo --backgrounds /work/backgrounds   # real photos
 
 Output (BOP-scenewise, the scenes directly under ``--out``)::
 
@@ -11,10 +12,14 @@ Output (BOP-scenewise, the scenes directly under ``--out``)::
              mask_visib/IMID_GTID.png  scene_gt.json  scene_gt_info.json  scene_camera.json
 
 A scene is one physics drop: a random subset of the target objects plus random distractor
-primitives fall onto a textured table (pybullet), with textured walls around and a procedural
-background behind. Each image of the scene is a new camera (distance, elevation 0-89 deg, any
+primitives fall onto a textured table (pybullet), with textured walls around and a background image
+behind. With ``--backgrounds DIR`` (photographs, e.g. from ``scripts/collect_backgrounds.sh``) each of
+these textures (background, table, walls, distractor colours) is a random crop of a photo with
+probability ``--photo-fraction`` (default 0.5) and procedural otherwise; without it all are procedural. Each image of the scene is a new camera (distance, elevation 0-89 deg, any
 azimuth, look-at the target cluster with a small offset, in-plane roll), new lights (ambient + 1-4
-directional, warm/cool tints, specular) and a new sensor response (see ``synth_sensor``).
+directional, warm/cool tints, specular) and a new sensor response (see ``synth_sensor``). Shading is
+in linear light (8-bit colours linearised in the shader); the sensor model applies auto exposure and
+the display gamma.
 
 Labels come from the renderer, not from estimates: ``mask`` = the instance rendered alone (its
 truncated part counted in ``px_count_all`` / ``bbox_obj`` as BOP's calc_gt_info does), ``mask_visib``
@@ -45,6 +50,7 @@ from crt6d.model.data.procedural import procedural_objects, write_procedural_mod
 from crt6d.model.data.render import Renderer
 from crt6d.model.data.synth_scene import Scene, build_scene, sample_camera, sample_lighting
 from crt6d.model.data.synth_sensor import SensorParams, apply_sensor
+from crt6d.model.data.synth_textures import PhotoSource
 
 __all__ = ["Camera", "SynthConfig", "load_objects", "generate", "render_scene", "main"]
 
@@ -107,6 +113,8 @@ class SynthConfig:
     targets_range: tuple[int, int] | None = None  # default: (min(3, N), min(N, 10))
     distractors_range: tuple[int, int] = (4, 14)
     min_visib_target: float = 0.1  # test_targets_bop19.json lists instances at least this visible
+    backgrounds: str | None = None  # folder of photographs for backgrounds / textures (None: procedural)
+    photo_fraction: float = 0.5     # share of textures that are photo crops when ``backgrounds`` is set
 
     def __post_init__(self) -> None:
         if self.scenes < 1 or self.images_per_scene < 1:
@@ -115,6 +123,8 @@ class SynthConfig:
             raise ValueError("rgb_ext must be 'png' or 'jpg'")
         if self.depth_scale <= 0:
             raise ValueError("depth_scale must be > 0")
+        if not 0.0 <= self.photo_fraction <= 1.0:
+            raise ValueError("photo_fraction must be in [0, 1]")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -167,6 +177,9 @@ _STATE: dict = {}
 
 
 def _state(cfg: SynthConfig) -> tuple[Renderer, dict[int, Mesh]]:
+    if "photos" not in _STATE or _STATE.get("photos_key") != cfg.backgrounds:
+        _STATE["photos"] = PhotoSource(cfg.backgrounds) if cfg.backgrounds else None
+        _STATE["photos_key"] = cfg.backgrounds
     key = (cfg.models, cfg.camera.width, cfg.camera.height, cfg.ssaa)
     if _STATE.get("key") != key:
         if "renderer" in _STATE:
@@ -175,7 +188,6 @@ def _state(cfg: SynthConfig) -> tuple[Renderer, dict[int, Mesh]]:
         ren = Renderer(cfg.camera.width, cfg.camera.height, ssaa=cfg.ssaa)
         for oid, m in meshes.items():
             ren.add_mesh(f"obj/{oid}", m)
-        _STATE.clear()
         _STATE.update(key=key, renderer=ren, meshes=meshes)
     return _STATE["renderer"], _STATE["meshes"]
 
@@ -203,7 +215,8 @@ def render_scene(cfg: SynthConfig, scene_id: int) -> dict:
     """Generate scene ``scene_id`` into ``cfg.out``; -> {"scene_id", "targets": [(im_id, obj_id, n)]}."""
     ren, meshes = _state(cfg)
     rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, scene_id]))
-    scene = build_scene(rng, ren, meshes, cfg.targets_range, cfg.distractors_range)
+    scene = build_scene(rng, ren, meshes, cfg.targets_range, cfg.distractors_range, _STATE["photos"],
+                        cfg.photo_fraction)
     sdir = Path(cfg.out) / f"{scene_id:06d}"
     for sub in ("rgb", "depth", "mask", "mask_visib"):
         (sdir / sub).mkdir(parents=True, exist_ok=True)
@@ -228,7 +241,7 @@ def _render_image(cfg: SynthConfig, ren: Renderer, scene: Scene, rng: np.random.
     items = scene.draw_items(T_w2c)
     n_t = len(scene.targets)
     light = sample_lighting(rng, T_w2c, scene.centre, scene.shadow_radius)
-    bg_gain = tuple(float(x) for x in rng.uniform(0.4, 1.1) * rng.uniform(0.9, 1.1, 3))
+    bg_gain = tuple(float(x) for x in rng.uniform(0.45, 1.2) * rng.uniform(0.9, 1.1, 3))
     out = ren.render(items, K, light, background="scene/bg", background_gain=bg_gain)
     rgb = apply_sensor(out.rgb, SensorParams.sample(rng), rng)
     depth_q = np.round(out.depth / cfg.depth_scale)
@@ -337,6 +350,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--depth-scale", type=float, default=0.1, help="mm per depth PNG unit (default 0.1)")
     p.add_argument("--ssaa", type=int, default=1, help="odd RGB supersampling factor (1 = off, 3 = 9x cost)")
     p.add_argument("--rgb-format", choices=("png", "jpg"), default="png")
+    p.add_argument("--backgrounds", metavar="DIR",
+                   help="folder of photographs: random crops become backgrounds and table / wall / distractor "
+                        "textures (scripts/collect_backgrounds.sh makes one); default: procedural only")
+    p.add_argument("--photo-fraction", type=float, default=0.5,
+                   help="share of those textures taken from --backgrounds (default 0.5, rest procedural)")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -352,7 +370,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = SynthConfig(out=str(Path(args.out).resolve()), models=models, scenes=args.scenes,
                           images_per_scene=args.images_per_scene, seed=args.seed, scene_offset=args.scene_offset,
-                          camera=cam, depth_scale=args.depth_scale, ssaa=args.ssaa, rgb_ext=args.rgb_format)
+                          camera=cam, depth_scale=args.depth_scale, ssaa=args.ssaa, rgb_ext=args.rgb_format,
+                          backgrounds=str(Path(args.backgrounds).resolve()) if args.backgrounds else None,
+                          photo_fraction=args.photo_fraction)
+        if cfg.backgrounds:
+            PhotoSource(cfg.backgrounds)  # fail early, in the parent
         if cfg.models != "procedural":
             load_objects(cfg.models)  # fail early, in the parent
     except (ValueError, FileNotFoundError) as e:

@@ -18,7 +18,7 @@ import numpy as np
 from crt6d.model.data.mesh import Mesh
 from crt6d.model.data.physics import drop_objects
 from crt6d.model.data.render import DrawItem, Lighting, Renderer
-from crt6d.model.data.synth_textures import marker_board, random_distractor, random_texture
+from crt6d.model.data.synth_textures import PhotoSource, marker_board, random_distractor, scene_texture
 
 __all__ = ["Scene", "build_scene", "sample_camera", "sample_lighting"]
 
@@ -57,14 +57,17 @@ class Scene:
 
 
 def build_scene(rng: np.random.Generator, ren: Renderer, meshes: dict[int, Mesh],
-                targets_range: tuple[int, int] | None, distractors_range: tuple[int, int]) -> Scene:
-    """Draw a scene (see the module docstring); target meshes must be uploaded as ``obj/<id>``."""
+                targets_range: tuple[int, int] | None, distractors_range: tuple[int, int],
+                photos: PhotoSource | None = None, photo_fraction: float = 0.5) -> Scene:
+    """Draw a scene (see the module docstring); target meshes must be uploaded as ``obj/<id>``.
+    With ``photos`` each background, table, wall and distractor texture is a crop of a real photo
+    with probability ``photo_fraction`` (else procedural)."""
     obj_ids = sorted(meshes)
     lo, hi = targets_range or (min(3, len(obj_ids)), min(len(obj_ids), 10))
     n_t = int(rng.integers(lo, hi + 1))
     targets = [int(x) for x in rng.choice(obj_ids, size=n_t, replace=False)]
     n_d = int(rng.integers(distractors_range[0], distractors_range[1] + 1))
-    distractors = [random_distractor(rng) for _ in range(n_d)]
+    distractors = [random_distractor(rng, photos, photo_fraction) for _ in range(n_d)]
     for j, d in enumerate(distractors):
         ren.add_mesh(f"scene/d{j}", d)
     vsets = [meshes[o].vertices for o in targets] + [d.vertices for d in distractors]
@@ -78,8 +81,10 @@ def build_scene(rng: np.random.Generator, ren: Renderer, meshes: dict[int, Mesh]
     static: list[DrawItem] = []
     walls: dict[int, tuple[np.ndarray, float]] = {}
     size = rng.uniform(1200, 2600)
-    table, uv = _plane(size, size, rng.uniform(120, 900), rng)
-    tex = marker_board(rng, 512) if rng.random() < 0.2 else random_texture(rng, 512)
+    tex, is_photo = ((marker_board(rng, 512), False) if rng.random() < 0.2 else
+                     scene_texture(rng, 512, photos, photo_fraction, with_kind=True))
+    # texture period (mm): photos are pictures of things, so they repeat less (no visible tiling)
+    table, uv = _plane(size, size, rng.uniform(500, 1800) if is_photo else rng.uniform(120, 900), rng)
     ren.add_mesh("scene/table", table, uv)
     ren.add_texture("scene/table", tex)
     T = np.eye(4)
@@ -97,9 +102,11 @@ def build_scene(rng: np.random.Generator, ren: Renderer, meshes: dict[int, Mesh]
         static.append(DrawItem("scene/board", T, 0, texture="scene/board", two_sided=True, casts_shadow=False,
                                **_material(rng, 0.2)))
     for w in range(int(rng.integers(0, 4))):
-        wall, uv = _plane(rng.uniform(1500, 4000), rng.uniform(1200, 3000), rng.uniform(150, 1500), rng)
+        tex, is_photo = scene_texture(rng, 256 if photos is None else 512, photos, photo_fraction, with_kind=True)
+        wall, uv = _plane(rng.uniform(1500, 4000), rng.uniform(1200, 3000),
+                          rng.uniform(800, 2500) if is_photo else rng.uniform(150, 1500), rng)
         ren.add_mesh(f"scene/w{w}", wall, uv)
-        ren.add_texture(f"scene/w{w}", random_texture(rng, 256))
+        ren.add_texture(f"scene/w{w}", tex)
         az, dist = rng.uniform(0, 2 * np.pi), rng.uniform(500, 2200)
         n_in = -np.array([math.cos(az), math.sin(az), 0.0])  # the wall faces the cluster
         T = np.eye(4)
@@ -109,7 +116,11 @@ def build_scene(rng: np.random.Generator, ren: Renderer, meshes: dict[int, Mesh]
         static.append(DrawItem(f"scene/w{w}", T, 0, texture=f"scene/w{w}", two_sided=True, casts_shadow=False,
                                **_material(rng, 0.3)))
         walls[len(static) - 1] = (n_in, dist)
-    ren.add_texture("scene/bg", random_texture(rng, 256))
+    if photos is not None and rng.random() < photo_fraction:  # a photo behind it all, at image aspect
+        bw = min(ren.width, 640)
+        ren.add_texture("scene/bg", photos.crop(rng, bw, max(1, round(bw * ren.height / ren.width))))
+    else:
+        ren.add_texture("scene/bg", scene_texture(rng, 256))
     t_mats = [_material(rng, 0.5, 0.15) for _ in targets]
     d_mats = [_material(rng, 0.8, 0.3) for _ in distractors]
     bounds = [(poses_w[i][:3, 3] + poses_w[i][:3, :3] @ (0.5 * (v.min(0) + v.max(0))),
@@ -174,7 +185,7 @@ def sample_lighting(rng: np.random.Generator, T_w2c: np.ndarray, centre: np.ndar
     n = int(rng.integers(1, 5))
     temp = rng.uniform(0, 1)
     dirs, cols = [], []
-    total = rng.uniform(0.55, 1.35)
+    total = rng.uniform(0.7, 1.6)  # linear light; the sensor's auto exposure sets the overall level
     weights = np.sort(rng.dirichlet(np.ones(n) * 0.8))[::-1]  # light 0 (shadows) is the strongest
     for i in range(n):
         if i == n - 1 and n > 1 and rng.random() < 0.3:
@@ -186,7 +197,7 @@ def sample_lighting(rng: np.random.Generator, T_w2c: np.ndarray, centre: np.ndar
         dirs.append(tuple(float(x) for x in d_c / np.linalg.norm(d_c)))
         cols.append(tuple(float(x) for x in (_WARM * (1 - t) + _COOL * t) * total * weights[i]))
     t_a = np.clip(temp + rng.normal(0, 0.2), 0, 1)
-    amb = (_WARM * (1 - t_a) + _COOL * t_a) * rng.uniform(0.08, 0.45)
+    amb = (_WARM * (1 - t_a) + _COOL * t_a) * rng.uniform(0.06, 0.4)
     shadow_c = T_w2c[:3, :3] @ centre + T_w2c[:3, 3]
     return Lighting(tuple(float(x) for x in amb), dirs, cols, shadow_centre=tuple(float(x) for x in shadow_c),
                     shadow_radius=radius, shadow_strength=float(rng.uniform(0.5, 1.0)))

@@ -1,8 +1,13 @@
-"""Camera response for synthetic images: exposure, white balance, vignetting, defocus / motion blur,
-signal-dependent noise, tone curve, saturation, quantisation and optional JPEG artefacts.
+"""Camera response for synthetic images: auto exposure, white balance, vignetting, defocus / motion
+blur, signal-dependent noise, saturation, tone curve (display gamma), quantisation and optional JPEG
+artefacts.
 
-Aimed at the look of the LM-O photos (old RGB-D sensor: soft focus, noise, limited dynamic range,
-warm light). ``SensorParams.sample(rng)`` draws one parameter set; ``apply_sensor`` is a pure
+The input is the renderer's linear-light RGB; the tone curve ``x ** (1 / gamma)`` with ``gamma`` drawn
+around the sRGB display gamma (2.2) encodes it for 8 bits. Auto exposure scales the image so that its
+centre-weighted mean luminance hits a drawn target (as a camera's metering does), then ``exposure``
+jitters that. Aimed at the look of the LM-O photos (old RGB-D sensor: bright, saturated, high contrast,
+some noise and soft focus, warm light); the ranges were set by comparing ``crt6d synth-stats`` of renders
+against the real photos. ``SensorParams.sample(rng)`` draws one parameter set; ``apply_sensor`` is a pure
 function of the image and the parameters plus a noise generator, so the result is reproducible.
 """
 
@@ -26,10 +31,12 @@ class SensorParams:
     motion_angle: float = 0.0        # rad
     shot_noise: float = 0.0          # variance per unit signal
     read_noise: float = 0.0          # std
-    gamma: float = 1.0               # output = input ** (1 / gamma)
+    gamma: float = 1.0               # output = input ** (1 / gamma); ~2.2 for linear renderer output
+    auto_exposure: float = 0.0       # > 0: scale to this centre-weighted mean luminance first (linear)
     black: float = 0.0               # black level lift (limited dynamic range)
     white: float = 1.0               # white level
     saturation: float = 1.0
+    contrast: float = 1.0            # display-domain contrast about mid grey (clips, as a camera's curve)
     jpeg_quality: int = 0            # 0 = no JPEG round trip
 
     @classmethod
@@ -38,19 +45,21 @@ class SensorParams:
         wb = wb / wb[1]
         motion = rng.random() < 0.15
         return cls(
-            exposure=float(np.exp(rng.uniform(np.log(0.65), np.log(1.5)))),
+            exposure=float(np.exp(rng.uniform(np.log(0.8), np.log(1.25)))),
             white_balance=tuple(float(x) for x in wb),
-            vignetting=float(rng.uniform(0.0, 0.45)),
-            blur_sigma=float(rng.uniform(0.0, 1.6)) if rng.random() < 0.85 else 0.0,
-            motion_len=int(rng.integers(3, 10)) if motion else 0,
+            vignetting=float(rng.uniform(0.0, 0.35)),
+            blur_sigma=float(rng.uniform(0.0, 1.1)) if rng.random() < 0.7 else 0.0,
+            motion_len=int(rng.integers(3, 8)) if motion else 0,
             motion_angle=float(rng.uniform(0, np.pi)),
-            shot_noise=float(rng.uniform(0.0, 0.006)),
-            read_noise=float(rng.uniform(0.002, 0.025)),
-            gamma=float(rng.uniform(0.8, 1.3)),
-            black=float(rng.uniform(0.0, 0.08)),
-            white=float(rng.uniform(0.85, 1.0)),
-            saturation=float(rng.uniform(0.65, 1.2)),
-            jpeg_quality=int(rng.integers(55, 96)) if rng.random() < 0.5 else 0,
+            shot_noise=float(rng.uniform(0.0, 0.004)),
+            read_noise=float(rng.uniform(0.001, 0.012)),
+            gamma=float(rng.uniform(1.9, 2.6)),
+            black=float(rng.uniform(0.0, 0.05)),
+            white=float(rng.uniform(0.88, 1.0)),
+            saturation=float(rng.uniform(0.9, 1.45)),
+            jpeg_quality=int(rng.integers(60, 96)) if rng.random() < 0.5 else 0,
+            auto_exposure=float(rng.uniform(0.10, 0.28)),
+            contrast=float(rng.uniform(1.05, 1.45)),
         )
 
 
@@ -78,7 +87,12 @@ def _radius2(h: int, w: int) -> np.ndarray:
 def apply_sensor(rgb: np.ndarray, p: SensorParams, rng: np.random.Generator) -> np.ndarray:
     """Float RGB [H,W,3] (renderer output, ~[0,1]) -> uint8 RGB [H,W,3] through the camera model."""
     h, w = rgb.shape[:2]
-    img = rgb.astype(np.float32) * (np.float32(p.exposure) * np.asarray(p.white_balance, np.float32))
+    gain = float(p.exposure)
+    if p.auto_exposure > 0:
+        wgt = np.exp(-_radius2(h, w) * 1.5)
+        lum = rgb[..., 0] * 0.2126 + rgb[..., 1] * 0.7152 + rgb[..., 2] * 0.0722
+        gain *= p.auto_exposure / max(float((lum * wgt).sum() / wgt.sum()), 1e-4)
+    img = rgb.astype(np.float32) * (np.float32(gain) * np.asarray(p.white_balance, np.float32))
     if p.vignetting > 0:
         img *= (1.0 - np.float32(p.vignetting / 2.0) * _radius2(h, w))[..., None]
     if p.blur_sigma > 0.05:
@@ -94,7 +108,10 @@ def apply_sensor(rgb: np.ndarray, p: SensorParams, rng: np.random.Generator) -> 
         img = grey + (img - grey) * np.float32(p.saturation)
     # tone curve (gamma, black/white level) and quantisation through a 12-bit look-up table
     q = np.clip(img * 4095.0 + 0.5, 0, 4095).astype(np.uint16)
-    lut = p.black + (p.white - p.black) * (np.arange(4096) / 4095.0) ** (1.0 / p.gamma)
+    lut = (np.arange(4096) / 4095.0) ** (1.0 / p.gamma)
+    if p.contrast != 1.0:
+        lut = np.clip(0.5 + (lut - 0.5) * p.contrast, 0.0, 1.0)
+    lut = p.black + (p.white - p.black) * lut
     lut = np.clip(lut * 255.0 + 0.5, 0, 255).astype(np.uint8)
     out = lut[q]
     if p.jpeg_quality:

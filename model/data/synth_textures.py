@@ -7,11 +7,18 @@ Texture kinds: value noise (multi-octave, mapped through a random palette), stri
 marker board (checker whose white squares hold random binary markers, like the LM-O board), linear /
 radial gradients, random shape clutter, wood-like rings; a second kind is sometimes blended in and a
 grain of noise is added.
+
+Real photographs: :class:`PhotoSource` lists the images of a folder (``crt6d synth --backgrounds DIR``,
+e.g. made by ``scripts/collect_backgrounds.sh``) and cuts random crops from them (random size,
+position, flip and quarter turn), used as backgrounds, table / wall textures and distractor colours;
+:func:`scene_texture` picks a photo crop with probability ``photo_fraction``, else a procedural one.
 """
 
 from __future__ import annotations
 
 import math
+import os
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -20,7 +27,9 @@ from crt6d.model.data.mesh import Mesh
 from crt6d.model.data.procedural import box_mesh, lathe_mesh, voxel_mesh
 
 __all__ = ["random_colour", "random_texture", "marker_board", "texture_colours", "random_distractor",
-           "TEXTURE_KINDS"]
+           "PhotoSource", "scene_texture", "TEXTURE_KINDS", "PHOTO_EXTS"]
+
+PHOTO_EXTS = (".jpg", ".jpeg", ".png", ".webp", ".bmp", ".tif", ".tiff")
 
 TEXTURE_KINDS = ("noise", "stripes", "checker", "markers", "gradient", "shapes", "wood")
 
@@ -200,9 +209,78 @@ def texture_colours(rng: np.random.Generator, mesh: Mesh, texture: np.ndarray, s
     return texture[vi, ui]
 
 
-def random_distractor(rng: np.random.Generator) -> Mesh:
+class PhotoSource:
+    """The photographs in ``folder`` (sorted by name, so a seed picks the same crops everywhere);
+    decoded lazily, at most ``max_side`` px on the longest side, and kept in memory."""
+
+    def __init__(self, folder: str | os.PathLike, max_side: int = 1280) -> None:
+        d = Path(folder)
+        if not d.is_dir():
+            raise FileNotFoundError(f"backgrounds folder not found: {d}")
+        self.paths = sorted(p for p in d.rglob("*") if p.suffix.lower() in PHOTO_EXTS and p.is_file())
+        if not self.paths:
+            raise FileNotFoundError(f"no images ({', '.join(PHOTO_EXTS)}) in {d}")
+        self.max_side = int(max_side)
+        self._cache: dict[int, np.ndarray] = {}
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def image(self, i: int) -> np.ndarray:
+        """Photo ``i`` as HxWx3 uint8 RGB."""
+        img = self._cache.get(i)
+        if img is None:
+            bgr = cv2.imread(str(self.paths[i]), cv2.IMREAD_COLOR)
+            if bgr is None:
+                raise OSError(f"could not read {self.paths[i]}")
+            h, w = bgr.shape[:2]
+            sc = self.max_side / max(h, w)
+            if sc < 1:
+                bgr = cv2.resize(bgr, (max(1, round(w * sc)), max(1, round(h * sc))), interpolation=cv2.INTER_AREA)
+            img = np.ascontiguousarray(bgr[..., ::-1])
+            self._cache[i] = img
+        return img
+
+    def crop(self, rng: np.random.Generator, width: int, height: int | None = None,
+             scale: tuple[float, float] = (0.2, 1.0)) -> np.ndarray:
+        """A random crop (side ``scale`` x the photo's shorter side, aspect of the output), randomly
+        flipped and (square outputs) turned, resized to ``height`` x ``width`` RGB uint8."""
+        height = width if height is None else height
+        img = self.image(int(rng.integers(len(self.paths))))
+        h, w = img.shape[:2]
+        aspect = width / height
+        ch = rng.uniform(*scale) * min(h, w / aspect)
+        cw = ch * aspect
+        x0, y0 = int(rng.uniform(0, w - cw + 1)), int(rng.uniform(0, h - ch + 1))
+        sub = img[y0:y0 + max(1, int(round(ch))), x0:x0 + max(1, int(round(cw)))]
+        interp = cv2.INTER_AREA if sub.shape[1] > width else cv2.INTER_LINEAR
+        out = cv2.resize(sub, (width, height), interpolation=interp)
+        if rng.random() < 0.5:
+            out = out[:, ::-1]
+        if width == height and rng.random() < 0.5:
+            out = np.rot90(out, int(rng.integers(1, 4)))
+        return np.ascontiguousarray(out)
+
+
+def scene_texture(rng: np.random.Generator, size: int, photos: PhotoSource | None = None,
+                  photo_fraction: float = 0.5, height: int | None = None,
+                  with_kind: bool = False) -> np.ndarray | tuple[np.ndarray, bool]:
+    """A photo crop (probability ``photo_fraction``, when ``photos`` is given) or a procedural
+    texture, ``size`` wide (``height`` high, default square). ``with_kind``: -> (texture, is_photo)."""
+    is_photo = photos is not None and rng.random() < photo_fraction
+    if is_photo:
+        tex = photos.crop(rng, size, height)
+    else:
+        tex = random_texture(rng, size)
+        if height is not None and height != size:
+            tex = cv2.resize(tex, (size, height), interpolation=cv2.INTER_LINEAR)
+    return (tex, is_photo) if with_kind else tex
+
+
+def random_distractor(rng: np.random.Generator, photos: PhotoSource | None = None,
+                      photo_fraction: float = 0.5) -> Mesh:
     """A random closed primitive (box, cylinder, cone, sphere, capsule, ring-free voxel blob, bowl-like
-    lathe), 25-260 mm, coloured with a random texture."""
+    lathe), 25-260 mm, coloured with a random texture (a photo crop with ``photo_fraction``)."""
     kind = int(rng.integers(0, 6))
     s = rng.uniform(25, 220, 3)
     if kind == 0:
@@ -238,7 +316,7 @@ def random_distractor(rng: np.random.Generator) -> Mesh:
         prof = [(0, -h / 2), (r, -h / 2), (r * rng.uniform(0.3, 0.9), 0.0), (r * rng.uniform(0.5, 1.0), h / 2),
                 (0, h / 2)]
         mesh = lathe_mesh(prof, n_seg=24, step=max(4.0, float(max(r, h)) / 20))
-    tex = random_texture(rng, 128)
+    tex = scene_texture(rng, 128, photos, photo_fraction)
     colours = texture_colours(rng, mesh, tex, rng.uniform(30, 200))
     return Mesh(mesh.vertices, mesh.faces, colours, mesh.normals)
 
