@@ -38,8 +38,10 @@ class AugmentConfig:
     amounts; these follow GDR-Net / CDPN practice, made stronger in colour and blur because our
     training images are renders and the LM-O photos are soft, noisy and warm).
 
-    ``p_background`` applies only where the instance has a ``mask_visib``; ``p_background_image`` is the
-    share of replaced backgrounds taken from other training images (the rest are procedural).
+    ``p_background`` applies only where the instance has a ``mask_visib``. With ``background_dir`` (a
+    folder of photographs, e.g. the one ``crt6d synth --backgrounds`` uses; ``crt6d train --backgrounds``)
+    a share ``p_background_photo`` of the replaced backgrounds are random crops of those photos; of the
+    rest, ``p_background_image`` are taken from other training images and the others are procedural.
     ``inplane_max_deg``: theta ~ U(-max, max) with probability ``p_inplane``.
     """
 
@@ -58,10 +60,12 @@ class AugmentConfig:
     inplane_max_deg: float = 45.0
     p_background: float = 0.3
     p_background_image: float = 0.5
+    background_dir: str | None = None
+    p_background_photo: float = 0.5
 
     def __post_init__(self) -> None:
         for name in ("p_color", "p_gaussian_blur", "p_motion_blur", "p_noise", "p_inplane",
-                     "p_background", "p_background_image"):
+                     "p_background", "p_background_image", "p_background_photo"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"AugmentConfig.{name} must be in [0, 1], got {v}")

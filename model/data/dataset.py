@@ -15,8 +15,9 @@ Per sample (``TrainSamples.sample``), in this order:
    ``cy = y + h/2 + U(-a, a) h``, ``side = scale * max(w, h) * U(1 - b, 1 + b)``; defaults a = b = 0.25,
    scale = 1.2 (the test-time enlargement, so train and test crops agree on average).
 4. Crop with :func:`crt6d.model.crop.crop_image` to s x s; background replacement (only with a
-   ``mask_visib``): the cropped mask, bilinearly resampled, is the alpha of a blend over a procedural
-   background or a random region of another training image.
+   ``mask_visib``): the cropped mask, bilinearly resampled, is the alpha of a blend over a crop of a
+   real photo (``AugmentConfig.background_dir``), a procedural background or a random region of another
+   training image.
 5. Photometric: colour jitter, Gaussian or motion blur, sensor noise (on the crop).
 6. Targets with :mod:`crt6d.model.geometry` (float64, then float32): ``gamma = t_to_gamma(t, box, K, s)``,
    ``rot6d_allo = matrix_to_rot6d(ego_to_allo(R, t))``, ``kp2d`` = keypoints projected with the crop K.
@@ -358,6 +359,13 @@ class TrainSamples(Dataset):
 
     def _background(self, rng: np.random.Generator, s: int) -> np.ndarray:
         A = self.config.augment
+        if A.background_dir and rng.random() < A.p_background_photo:
+            photos = getattr(self, "_photos", None)
+            if photos is None or photos[0] != A.background_dir:  # per process, decoded lazily
+                from crt6d.model.data.synth_textures import PhotoSource
+
+                photos = self._photos = (A.background_dir, PhotoSource(A.background_dir, max_side=640))
+            return photos[1].crop(rng, s, scale=(0.15, 1.0))
         if rng.random() < A.p_background_image:
             _, im, _ = self.record(int(rng.integers(len(self._items))))
             other = self._load(("bgr", im.rgb_path), im.load_bgr)
