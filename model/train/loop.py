@@ -231,6 +231,7 @@ def train(args) -> dict:
     datasets = [BopDataset(d) for d in hp["data"]]
     sample_cfg = SampleConfig(input_size=config.input_size, min_visib_fract=hp["min_visib"],
                               aux_stride=aux_stride)
+    sample_cfg = dataclasses.replace(sample_cfg, augment=dataclasses.replace(sample_cfg.augment, background_dir=getattr(args, "backgrounds", None)))
     if not hp.get("augment", True):
         sample_cfg = dataclasses.replace(sample_cfg, augment=None, zoom=None)
     samples = TrainSamples(datasets, objects, sample_cfg, seed=seed, cache_mb=args.cache_mb)
@@ -439,6 +440,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
     ap.add_argument("--stop-after", type=int, default=0, help="checkpoint and exit at this step (train in bursts)")
     ap.add_argument("--time-limit", type=float, default=0, help="checkpoint and exit after this many minutes")
+    ap.add_argument("--backgrounds", metavar="DIR", help="folder of photographs for background replacement (AugmentConfig.background_dir, e.g. /work/backgrounds)")
     ap.add_argument("--no-augment", action="store_true", help="no augmentation at all: no photometric/in-plane/background changes, no zoom-in jitter")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
