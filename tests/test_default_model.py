@@ -7,14 +7,14 @@ import pytest
 from crt6d.model.checkpoint import default_checkpoint_path, load_checkpoint, read_metadata
 
 LMO_IDS = [1, 5, 6, 8, 9, 10, 11, 12]
-# Floors on 6 fresh LM-O renders (seed 424242, GT boxes), final iteration, from measurements (README,
-# "Training and evaluation"). Measured: session 9's bundled model AUC of ADD(-S) 45.8% (iterations 0..3:
-# 42.2 / 45.8 / 45.8 / 45.8), ADD(-S)@0.1d 18.75% (6 of 32 targets); session 8's 44.4% / 21.9% (7 of 32);
-# session 7's 40.2% / 15.6%; session 6's 31.2% / 9.4%; session 5's 32.3% / 6.25%; session 4's 25.8% /
-# 6.25%; session 3's 26.2% / 0.0%; session 2's 23.9% / 0.0%; a random-weight model on the same renders:
-# AUC 10.8%, ADD(-S)@0.1d 3.1% (1 target). The floors sit between random and the bundled model with room
-# for a few targets of numeric noise: the AUC must beat random by almost 3x, ADD(-S)@0.1d must count at
-# least 4 targets (random gets 1, the bundled model 6); raise both when the model improves.
+# What the floors guard: the bundled model must stay well above chance on 6 fresh LM-O renders (seed
+# 424242, ground-truth boxes), scored at the final refinement iteration. A seed reproduces the renders
+# only on the same machine and renderer version, so the numbers move a little between machines.
+# Reference points on these renders: a random-weight model scores an AUC of ADD(-S) of 10.8% and
+# ADD(-S)@0.1d 3.1% (1 of 32 targets); the bundled model scores 50.5% and 25.0% (8 of 32; measured
+# 2026-12-15). The floors sit between the two, with room for a few targets of numeric noise: the AUC must
+# be almost 3x random, and ADD(-S)@0.1d of 12% needs at least 4 of the 32 targets. Raise both when a
+# better model is bundled; its accuracy on the full test splits is in docs/training.md.
 AUC_FLOOR = 30.0
 ADD_S_FLOOR = 12.0
 
