@@ -8,6 +8,11 @@
 # Both service variants answer as `service` on the compose network, the name Prometheus scrapes.
 # Server flags: the `command` below (see `crt6d serve --help`); a trained checkpoint: mount it and add
 # --checkpoint /models/<file>.safetensors.
+# Security: the token file (one bearer token per line) and the TLS certificate come in as compose secrets
+# (files next to this one, never committed): create ./secrets/tokens.txt, ./secrets/server.pem and
+# ./secrets/server.key (and ./secrets/ca.pem for mutual TLS, with --tls-client-ca /run/secrets/crt6d_client_ca).
+# Clients then use https:// and grpcs:// with --ca and --token (or CRT6D_TOKEN). The health check stays
+# open (/readyz needs no token).
 
 name: crt6d
 
@@ -23,8 +28,13 @@ x-service: &service
   command: >-
     crt6d serve --host 0.0.0.0 --http-port 8080 --grpc-port 50051
     --max-batch-size 16 --max-delay-ms 5 --max-queue 256 --grace-s 10
+    --auth-token-file /run/secrets/crt6d_tokens
+    --tls-cert /run/secrets/crt6d_tls_cert --tls-key /run/secrets/crt6d_tls_key
+  secrets: [crt6d_tokens, crt6d_tls_cert, crt6d_tls_key]
+  tmpfs:
+    - /tmp:size=256m
   healthcheck:
-    test: ["CMD", "python", "-c", "import sys, urllib.request; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8080/readyz', timeout=2).status == 200 else 1)"]
+    test: ["CMD", "python", "-c", "import ssl, sys, urllib.request; sys.exit(0 if urllib.request.urlopen('https://127.0.0.1:8080/readyz', timeout=2, context=ssl._create_unverified_context()).status == 200 else 1)"]
     interval: 15s
     timeout: 3s
     start_period: 120s
@@ -92,6 +102,14 @@ services:
       - ./grafana/provisioning:/etc/grafana/provisioning:ro
       - ./grafana/dashboards:/var/lib/grafana/dashboards:ro
       - grafana-data:/var/lib/grafana
+
+secrets:
+  crt6d_tokens:
+    file: ./secrets/tokens.txt
+  crt6d_tls_cert:
+    file: ./secrets/server.pem
+  crt6d_tls_key:
+    file: ./secrets/server.key
 
 volumes:
   prometheus-data:

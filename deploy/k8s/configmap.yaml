@@ -19,3 +19,7 @@ data:
   # SIGTERM drain budget; terminationGracePeriodSeconds = preStop sleep (5) + this + 5 s margin
   CRT6D_GRACE_S: "10"
   CRT6D_LOG_LEVEL: "info"
+  # concurrency bounds: requests waiting for or in decoding, gRPC calls (streams included), REST estimates
+  CRT6D_MAX_DECODE_QUEUE: "32"
+  CRT6D_GRPC_MAX_CONCURRENT_RPCS: "64"
+  CRT6D_HTTP_MAX_CONCURRENT_REQUESTS: "64"

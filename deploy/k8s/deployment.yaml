@@ -2,6 +2,17 @@
 # probes, Kubernetes >= 1.24); the startup probe covers loading the weights and the warm-up batch.
 # Shutdown: preStop sleeps 5 s so endpoints drop the pod before SIGTERM; then the server drains for
 # CRT6D_GRACE_S (10 s); terminationGracePeriodSeconds (20) = 5 + 10 + 5 s margin.
+#
+# Secrets (create them before applying; never commit them):
+#   kubectl create secret generic crt6d-auth --from-file=tokens=./tokens.txt    # bearer tokens, one per line
+#   kubectl create secret tls crt6d-tls --cert=server.pem --key=server.key      # optional, see below
+#   kubectl create secret generic crt6d-client-ca --from-file=ca.pem=./ca.pem   # optional: mutual TLS
+# The token file is required (--auth-token-file): every call but /healthz, /readyz, /metrics and the gRPC
+# health service needs "Authorization: Bearer <token>" (gRPC: authorization metadata).
+# TLS: the kubelet's native gRPC probes speak plaintext, so with the probes below TLS is terminated in
+# front of the pod (ingress / mesh). To serve TLS from the pod itself, uncomment the --tls-* args and
+# switch the probes to httpGet {path: /readyz, port: http, scheme: HTTPS} (the kubelet does not verify
+# certificates; with --tls-client-ca, i.e. mutual TLS, use an exec probe that presents a client cert).
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -57,6 +68,13 @@ spec:
             - --max-detections=$(CRT6D_MAX_DETECTIONS)
             - --grace-s=$(CRT6D_GRACE_S)
             - --log-level=$(CRT6D_LOG_LEVEL)
+            - --max-decode-queue=$(CRT6D_MAX_DECODE_QUEUE)
+            - --grpc-max-concurrent-rpcs=$(CRT6D_GRPC_MAX_CONCURRENT_RPCS)
+            - --http-max-concurrent-requests=$(CRT6D_HTTP_MAX_CONCURRENT_REQUESTS)
+            - --auth-token-file=/etc/crt6d/auth/tokens
+            # - --tls-cert=/etc/crt6d/tls/tls.crt
+            # - --tls-key=/etc/crt6d/tls/tls.key
+            # - --tls-client-ca=/etc/crt6d/client-ca/ca.pem
           envFrom:
             - configMapRef:
                 name: crt6d-config
@@ -106,6 +124,22 @@ spec:
           volumeMounts:
             - name: tmp
               mountPath: /tmp
+            - name: auth
+              mountPath: /etc/crt6d/auth
+              readOnly: true
+            - name: tls
+              mountPath: /etc/crt6d/tls
+              readOnly: true
+            - name: client-ca
+              mountPath: /etc/crt6d/client-ca
+              readOnly: true
       volumes:
+        # caches only: request bodies are held in memory (bounded by --max-image-bytes), never spooled here
         - name: tmp
-          emptyDir: {}
+          emptyDir: {sizeLimit: 1Gi}
+        - name: auth
+          secret: {secretName: crt6d-auth, defaultMode: 0440}
+        - name: tls
+          secret: {secretName: crt6d-tls, defaultMode: 0440, optional: true}
+        - name: client-ca
+          secret: {secretName: crt6d-client-ca, defaultMode: 0440, optional: true}

@@ -13,7 +13,10 @@ rule_files:
 scrape_configs:
   - job_name: crt6d
     metrics_path: /metrics
-    scheme: http
+    # the compose service serves TLS (its certificate is in ./secrets); /metrics itself needs no token
+    scheme: https
+    tls_config:
+      insecure_skip_verify: true
     static_configs:
       - targets: ["service:8080"]
         labels:
