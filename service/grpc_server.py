@@ -27,7 +27,7 @@ from grpc_reflection.v1alpha import reflection
 
 from crt6d.proto.crt6d.v1 import pose_pb2, pose_service_pb2, pose_service_pb2_grpc
 from crt6d.service.core import PoseService
-from crt6d.service.errors import QueueFull, ServiceError, Unauthenticated, as_service_error, mapping_for, new_request_id
+from crt6d.service.errors import InvalidArgument, QueueFull, ServiceError, Unauthenticated, as_service_error, mapping_for, new_request_id
 from crt6d.service.security import TokenAuth, grpc_method_is_open, read_pem
 from crt6d.service.schemas import (
     CameraInput,
@@ -225,20 +225,21 @@ class GuardInterceptor(grpc.aio.ServerInterceptor):
                 log.error("unhandled error in %s (request id %s)", method, rid, exc_info=exc)
             await _abort(context, err, rid)
 
+        deserialize = _safe_deserializer(handler.request_deserializer)
         if handler.unary_unary is not None:
             inner = handler.unary_unary
 
             async def unary_unary(request, context):
                 rid = await enter(context)
                 try:
-                    return await inner(request, context)
+                    return await inner(_check_message(request), context)
                 except BaseException as exc:  # noqa: BLE001 - re-raised or mapped
                     await fail(context, exc, rid)
                 finally:
                     _CALL_IDS.pop(id(context), None)
 
             return grpc.unary_unary_rpc_method_handler(
-                unary_unary, request_deserializer=handler.request_deserializer,
+                unary_unary, request_deserializer=deserialize,
                 response_serializer=handler.response_serializer,
             )
 
@@ -246,6 +247,10 @@ class GuardInterceptor(grpc.aio.ServerInterceptor):
             async def call(request_or_iterator, context):
                 rid = await enter(context)
                 try:
+                    if hasattr(request_or_iterator, "__aiter__"):
+                        request_or_iterator = _checked_stream(request_or_iterator)
+                    else:
+                        request_or_iterator = _check_message(request_or_iterator)
                     result = inner(request_or_iterator, context)
                     if hasattr(result, "__aiter__"):
                         async for item in result:
@@ -261,12 +266,12 @@ class GuardInterceptor(grpc.aio.ServerInterceptor):
 
         if handler.unary_stream is not None:
             return grpc.unary_stream_rpc_method_handler(
-                streaming(handler.unary_stream), request_deserializer=handler.request_deserializer,
+                streaming(handler.unary_stream), request_deserializer=deserialize,
                 response_serializer=handler.response_serializer,
             )
         if handler.stream_stream is not None:
             return grpc.stream_stream_rpc_method_handler(
-                streaming(handler.stream_stream), request_deserializer=handler.request_deserializer,
+                streaming(handler.stream_stream), request_deserializer=deserialize,
                 response_serializer=handler.response_serializer,
             )
         if handler.stream_unary is not None:
@@ -275,17 +280,48 @@ class GuardInterceptor(grpc.aio.ServerInterceptor):
             async def stream_unary(request_iterator, context):
                 rid = await enter(context)
                 try:
-                    return await inner_su(request_iterator, context)
+                    return await inner_su(_checked_stream(request_iterator), context)
                 except BaseException as exc:  # noqa: BLE001
                     await fail(context, exc, rid)
                 finally:
                     _CALL_IDS.pop(id(context), None)
 
             return grpc.stream_unary_rpc_method_handler(
-                stream_unary, request_deserializer=handler.request_deserializer,
+                stream_unary, request_deserializer=deserialize,
                 response_serializer=handler.response_serializer,
             )
         return handler
+
+
+class _BadMessage:
+    """What the deserializer hands on for bytes that are not the method's protobuf message."""
+
+    def __init__(self, error: Exception) -> None:
+        self.error = error
+
+
+def _safe_deserializer(deserialize):
+    if deserialize is None:
+        return None
+
+    def safe(data: bytes):
+        try:
+            return deserialize(data)
+        except Exception as exc:  # noqa: BLE001 - a malformed message is the client's error
+            return _BadMessage(exc)
+
+    return safe
+
+
+def _check_message(message):
+    if isinstance(message, _BadMessage):
+        raise InvalidArgument("the request is not a valid protobuf message of this method", field="body")
+    return message
+
+
+async def _checked_stream(iterator):
+    async for message in iterator:
+        yield _check_message(message)
 
 
 async def _abort(context, err: ServiceError, rid: str) -> None:
