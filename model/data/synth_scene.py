@@ -197,10 +197,10 @@ def sample_lighting(rng: np.random.Generator, T_w2c: np.ndarray, centre: np.ndar
         dirs.append(tuple(float(x) for x in d_c / np.linalg.norm(d_c)))
         cols.append(tuple(float(x) for x in (_WARM * (1 - t) + _COOL * t) * total * weights[i]))
     t_a = np.clip(temp + rng.normal(0, 0.2), 0, 1)
-    amb = (_WARM * (1 - t_a) + _COOL * t_a) * rng.uniform(0.06, 0.4)
+    amb = (_WARM * (1 - t_a) + _COOL * t_a) * rng.uniform(0.12, 0.45)
     shadow_c = T_w2c[:3, :3] @ centre + T_w2c[:3, 3]
     return Lighting(tuple(float(x) for x in amb), dirs, cols, shadow_centre=tuple(float(x) for x in shadow_c),
-                    shadow_radius=radius, shadow_strength=float(rng.uniform(0.5, 1.0)))
+                    shadow_radius=radius, shadow_strength=float(rng.uniform(0.35, 0.9)))
 
 
 

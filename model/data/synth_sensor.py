@@ -47,19 +47,19 @@ class SensorParams:
         return cls(
             exposure=float(np.exp(rng.uniform(np.log(0.8), np.log(1.25)))),
             white_balance=tuple(float(x) for x in wb),
-            vignetting=float(rng.uniform(0.0, 0.35)),
+            vignetting=float(rng.uniform(0.0, 0.3)),
             blur_sigma=float(rng.uniform(0.0, 1.1)) if rng.random() < 0.7 else 0.0,
             motion_len=int(rng.integers(3, 8)) if motion else 0,
             motion_angle=float(rng.uniform(0, np.pi)),
             shot_noise=float(rng.uniform(0.0, 0.004)),
             read_noise=float(rng.uniform(0.001, 0.012)),
             gamma=float(rng.uniform(1.9, 2.6)),
-            black=float(rng.uniform(0.0, 0.05)),
+            black=float(rng.uniform(0.01, 0.06)),
             white=float(rng.uniform(0.88, 1.0)),
-            saturation=float(rng.uniform(0.9, 1.45)),
+            saturation=float(rng.uniform(0.85, 1.35)),
             jpeg_quality=int(rng.integers(60, 96)) if rng.random() < 0.5 else 0,
-            auto_exposure=float(rng.uniform(0.10, 0.28)),
-            contrast=float(rng.uniform(1.05, 1.45)),
+            auto_exposure=float(rng.uniform(0.11, 0.28)),
+            contrast=float(rng.uniform(1.1, 1.5)),
         )
 
 
@@ -89,7 +89,7 @@ def apply_sensor(rgb: np.ndarray, p: SensorParams, rng: np.random.Generator) -> 
     h, w = rgb.shape[:2]
     gain = float(p.exposure)
     if p.auto_exposure > 0:
-        wgt = np.exp(-_radius2(h, w) * 1.5)
+        wgt = np.exp(-_radius2(h, w) * 3.0)
         lum = rgb[..., 0] * 0.2126 + rgb[..., 1] * 0.7152 + rgb[..., 2] * 0.0722
         gain *= p.auto_exposure / max(float((lum * wgt).sum() / wgt.sum()), 1e-4)
     img = rgb.astype(np.float32) * (np.float32(gain) * np.asarray(p.white_balance, np.float32))

@@ -29,14 +29,15 @@ from crt6d.model.data.procedural import box_mesh, lathe_mesh, voxel_mesh
 __all__ = ["random_colour", "random_texture", "marker_board", "texture_colours", "random_distractor",
            "PhotoSource", "scene_texture", "TEXTURE_KINDS", "PHOTO_EXTS"]
 
+PHOTO_MEAN_GREY = (80.0, 175.0)  # photo textures are rescaled to a mean grey drawn from this range
 PHOTO_EXTS = (".jpg", ".jpeg", ".png", ".webp", ".bmp", ".tif", ".tiff")
 
 TEXTURE_KINDS = ("noise", "stripes", "checker", "markers", "gradient", "shapes", "wood")
 
 
-def random_colour(rng: np.random.Generator, v_range=(0.15, 1.0)) -> np.ndarray:
-    """Random RGB in [0,1] via HSV (uniform hue, any saturation, value in ``v_range``)."""
-    h, s, v = rng.uniform(0, 180), rng.uniform(0, 1) ** 0.7, rng.uniform(*v_range)
+def random_colour(rng: np.random.Generator, v_range=(0.3, 1.0)) -> np.ndarray:
+    """Random RGB in [0,1] via HSV (uniform hue, saturation U(0, 0.9), value in ``v_range``)."""
+    h, s, v = rng.uniform(0, 180), rng.uniform(0, 0.9), rng.uniform(*v_range)
     hsv = np.array([[[h, s * 255, v * 255]]], np.float32)
     return cv2.cvtColor(hsv.astype(np.uint8), cv2.COLOR_HSV2RGB)[0, 0].astype(np.float64) / 255.0
 
@@ -265,11 +266,15 @@ class PhotoSource:
 def scene_texture(rng: np.random.Generator, size: int, photos: PhotoSource | None = None,
                   photo_fraction: float = 0.5, height: int | None = None,
                   with_kind: bool = False) -> np.ndarray | tuple[np.ndarray, bool]:
-    """A photo crop (probability ``photo_fraction``, when ``photos`` is given) or a procedural
-    texture, ``size`` wide (``height`` high, default square). ``with_kind``: -> (texture, is_photo)."""
+    """A photo crop (probability ``photo_fraction``, when ``photos`` is given; its mean grey rescaled to
+    U(:data:`PHOTO_MEAN_GREY`), factor 0.7-3) or a procedural texture, ``size`` wide (``height`` high, default square). ``with_kind``: -> (texture, is_photo)."""
     is_photo = photos is not None and rng.random() < photo_fraction
     if is_photo:
         tex = photos.crop(rng, size, height)
+        # a photo of a dark scene is not a dark material: rescale to a drawn mean grey level
+        mean = float(cv2.cvtColor(tex, cv2.COLOR_RGB2GRAY).mean())
+        gain = float(np.clip(rng.uniform(*PHOTO_MEAN_GREY) / max(mean, 1.0), 0.7, 3.0))
+        tex = np.clip(tex.astype(np.float32) * gain + 0.5, 0, 255).astype(np.uint8)
     else:
         tex = random_texture(rng, size)
         if height is not None and height != size:
