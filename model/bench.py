@@ -3,8 +3,9 @@
 For each precision (fp32, bf16 autocast on CPU; fp32, fp16, bf16 on CUDA) and batch size, times the
 backbone (``encode``) and the cascade (``decode`` with 0..N refiners) separately, and prints crops/s
 plus the share of time in the backbone, the coarse head and each refiner (refiner i's time is
-decode(n_iter=i) - decode(n_iter=i-1)). channels_last, inference_mode, random weights (throughput does
-not depend on the weights).
+decode(n_iter=i) - decode(n_iter=i-1)). Everything runs through the served inference core
+(:mod:`crt6d.model.inference`: crop packing, channels_last, autocast, inference_mode); crops/s is its
+whole batch call (uint8 crops in, trajectories out). Random weights (throughput does not depend on them).
 """
 
 from __future__ import annotations
@@ -27,56 +28,40 @@ def _timeit(fn, sync, warmup: int, iters: int) -> float:
 
 def bench(preset: str = "cpu", batches=(1, 8, 32), device: str = "cpu", precisions=None, warmup: int = 2,
           iters: int = 5, min_seconds: float = 0.0) -> list[dict]:
+    import numpy as np
     import torch
 
     from crt6d.model.config import get_preset
+    from crt6d.model.inference import InferenceCore, resolve_device
     from crt6d.model.network import build_model
     from crt6d.model.objects import cube_object_set
 
     config = get_preset(preset)
     objects = cube_object_set(config.n_keypoints)
-    dev = torch.device(device)
-    model = build_model(config, objects).eval().to(dev).to(memory_format=torch.channels_last)
+    dev = resolve_device(device)
+    model = build_model(config, objects)
     if precisions is None:
         precisions = ["fp32", "bf16"] if dev.type == "cpu" else ["fp32", "fp16", "bf16"]
-    sync = (lambda: torch.cuda.synchronize()) if dev.type == "cuda" else (lambda: None)
-    dtypes = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
-    s = config.input_size
     rows = []
     for prec in precisions:
+        core = InferenceCore(model, objects, dev, prec)  # the served path: channels_last, autocast
         for B in batches:
-            imgs = torch.rand(B, 3, s, s, device=dev).contiguous(memory_format=torch.channels_last)
-            K = torch.tensor([[572.0, 0, 320], [0, 572, 240], [0, 0, 1]], device=dev).expand(B, 3, 3)
-            box = torch.tensor([320.0, 240.0, 200.0], device=dev).expand(B, 3)
+            crops = core.dummy_inputs(B)
+            for c in crops:  # coarse start for every crop, random pixels
+                c.init_R = c.init_t = None
+                c.crop = np.random.default_rng(B).integers(0, 256, c.crop.shape, dtype=np.uint8)
+            imgs = core.pack([c.crop for c in crops])
+            K = torch.as_tensor(np.stack([c.K for c in crops]), dtype=torch.float32, device=dev)
+            box = torch.as_tensor(np.stack([c.box for c in crops]), dtype=torch.float32, device=dev)
             idx = torch.zeros(B, dtype=torch.long, device=dev)
-            ac = dtypes[prec]
-
-            def ctx():
-                return torch.autocast(dev.type, dtype=ac, enabled=ac is not None)
-
-            with torch.inference_mode():
-                with ctx():
-                    feats = model.encode(imgs)
-                n_it = max(iters, 1)
-
-                def enc():
-                    with ctx():
-                        model.encode(imgs)
-
-                t_enc = _timeit(enc, sync, warmup, n_it)
-                if min_seconds and t_enc * n_it < min_seconds:
-                    n_it = max(n_it, int(min_seconds / max(t_enc, 1e-6)))
-                t_dec = []
-                for k in range(config.n_refiners + 1):
-                    def dec(k=k):
-                        with ctx():
-                            model.decode(feats, idx, box, K, n_iter=k)
-                    t_dec.append(_timeit(dec, sync, warmup, n_it))
-
-                def full():
-                    with ctx():
-                        model(imgs, idx, box, K)
-                t_full = _timeit(full, sync, warmup, n_it)
+            feats = core.encode(imgs)
+            n_it = max(iters, 1)
+            t_enc = _timeit(lambda: core.encode(imgs), core.sync, warmup, n_it)
+            if min_seconds and t_enc * n_it < min_seconds:
+                n_it = max(n_it, int(min_seconds / max(t_enc, 1e-6)))
+            t_dec = [_timeit(lambda k=k: core.decode(feats, idx, box, K, n_iter=k), core.sync, warmup, n_it)
+                     for k in range(core.n_refiners + 1)]
+            t_full = _timeit(lambda: core.run(crops), core.sync, warmup, n_it)
             refiner = [max(t_dec[k] - t_dec[k - 1], 0.0) for k in range(1, len(t_dec))]
             total = t_enc + t_dec[-1]
             rows.append({
@@ -117,7 +102,9 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    device = ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device
+    from crt6d.model.inference import resolve_device
+
+    device = resolve_device(args.device).type
     rows = bench(args.preset, args.batch, device, args.precision, args.warmup, args.iters)
     machine = torch.cuda.get_device_name(0) if device == "cuda" else f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads"
     if args.json:

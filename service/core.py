@@ -260,16 +260,13 @@ class PoseService:
         self._notify()
 
     async def _warmup(self) -> None:
-        s = self.engine.input_size
-        crop = np.full((s, s, 3), 127, np.uint8)
-        K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
-        box = np.array([320.0, 240.0, 200.0])
+        """The inference core's warm-up crops, through the batcher (batch sizes 1 and max_batch_size)."""
         n = self.config.max_batch_size
         for size in sorted({1, n}):
             jobs = [
-                CropJob(crop=crop, obj_idx=0, box=box, K=K, n_iter=self.max_iterations,
-                        init_R=np.eye(3) if i % 2 else None, init_t=np.array([0, 0, 800.0]) if i % 2 else None)
-                for i in range(size)
+                CropJob(crop=c.crop, obj_idx=c.obj_idx, box=c.box, K=c.K, n_iter=self.max_iterations,
+                        init_R=c.init_R, init_t=c.init_t)
+                for c in self.engine.warmup_inputs(size)
             ]
             await asyncio.gather(*self.batcher.submit(jobs))
 

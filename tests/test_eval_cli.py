@@ -116,7 +116,7 @@ def test_eval_cli_oracle_poses_score_100(ckpt, tiny_bop, monkeypatch, capsys):
 
     gt = {(im.scene_id, im.im_id, g.gt_id): g for im in BopDataset(tiny_bop, "test") for g in im.instances}
 
-    def oracle(loaded, images, requests, n_iter, batch, device, progress):
+    def oracle(core, images, requests, n_iter, batch, progress):
         T = (n_iter if n_iter is not None else 3) + 1
         R = np.stack([np.stack([gt[(r.scene_id, r.im_id, r.gt_id)].R] * T) for r in requests])
         t = np.stack([np.stack([gt[(r.scene_id, r.im_id, r.gt_id)].t] * T) for r in requests])

@@ -44,6 +44,7 @@ from crt6d.model.crop import crop_affine, crop_image, crop_intrinsics_np, square
 from crt6d.model.data import augment as aug
 from crt6d.model.data.augment import AugmentConfig
 from crt6d.model.data.bop import BopDataset, BopImage, GtInstance, VisibilityFilter
+from crt6d.model.inference import BOX_SCALE, crop_box, crop_detections, pack_images
 from crt6d.model.objects import ObjectSet
 
 __all__ = [
@@ -351,7 +352,7 @@ class TrainSamples(Dataset):
         w, h = max(w, 1.0), max(h, 1.0)
         Z = self.config.zoom
         if Z is None:
-            return square_box_np((x, y, w, h), 1.2)
+            return crop_box((x, y, w, h))  # the test-time crop
         cx = x + w / 2 + rng.uniform(-Z.shift, Z.shift) * w
         cy = y + h / 2 + rng.uniform(-Z.shift, Z.shift) * h
         side = Z.scale * max(w, h) * rng.uniform(1 - Z.scale_jitter, 1 + Z.scale_jitter)
@@ -471,19 +472,20 @@ def build_train_loader(datasets: Sequence[BopDataset] | BopDataset, objects: Obj
 
 
 # ----------------------------------------------------------------------------------------- test time
-def crop_detection(image: np.ndarray, bbox_xywh, s: int, scale: float = 1.2) -> tuple[np.ndarray, np.ndarray]:
-    """Test-time crop of a detection: box = (x + w/2, y + h/2, scale * max(w, h)); -> (s x s x 3 uint8, box [3])."""
-    box = square_box_np(bbox_xywh, scale)
-    return crop_image(image, box, s), box
+def crop_detection(image: np.ndarray, bbox_xywh, s: int, scale: float = BOX_SCALE) -> tuple[np.ndarray, np.ndarray]:
+    """Test-time crop of a detection (the inference core's, :func:`crt6d.model.inference.crop_detections`)
+    -> (s x s x 3 uint8, box [3])."""
+    (crop,), (box,) = crop_detections(image, [bbox_xywh], s, scale)
+    return crop, box
 
 
 def make_test_input(image: np.ndarray, K: np.ndarray, bbox_xywh, obj_idx: int, s: int,
-                    scale: float = 1.2) -> dict[str, torch.Tensor]:
-    """The network inputs for one detection (unbatched; stack or default-collate them):
-    image [3,s,s] float32 in [0,1], obj_idx [] long, box [3], K [3,3] float32."""
+                    scale: float = BOX_SCALE) -> dict[str, torch.Tensor]:
+    """The network inputs for one detection (unbatched; stack or default-collate them), packed by the
+    inference core: image [3,s,s] float32 in [0,1], obj_idx [] long, box [3], K [3,3] float32."""
     crop, box = crop_detection(image, bbox_xywh, s, scale)
     return {
-        "image": _image_tensor(crop),
+        "image": pack_images(crop[None], channels_last=False)[0],
         "obj_idx": torch.tensor(int(obj_idx), dtype=torch.long),
         "box": torch.from_numpy(box).float(),
         "K": torch.from_numpy(np.asarray(K, np.float64)).float(),

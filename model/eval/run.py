@@ -18,7 +18,8 @@ What is measured (DESIGN.md §4; definitions in :mod:`metrics` and :mod:`bop_ar`
 All numbers are percentages. Boxes: ``--boxes gt`` crops every valid target GT instance from its
 ``bbox_visib`` (optionally jittered, seeded; score 1), ``--boxes FILE`` uses a BOP-style detection file
 ``[{scene_id, image_id, category_id, bbox [x,y,w,h], score}]`` (per target, the ``inst_count``
-best-scored detections). The JSON summary records which. Crop box = ``square_box(bbox, 1.2)``.
+best-scored detections). The JSON summary records which. Crops, precision and batching are the
+served code's (:mod:`crt6d.model.inference`; crop box = 1.2 x max(w, h) of the box).
 
 Targets: ``test_targets_bop19.json`` of the split (or its dataset root) when present, else built from
 the GT like BOP does (instances with visib_fract >= 0.1). Object data for the metrics (points,
@@ -94,6 +95,7 @@ class EvalConfig:
     iterations: int | None = None
     batch: int = 16
     device: str = "cpu"
+    precision: str = "auto"  # the inference core's rule (as crt6d serve)
     out: Path | None = None
     csv_per_iteration: bool = False
     models: Path | None = None
@@ -248,7 +250,7 @@ def init_from_noisy_gt(requests: Sequence[CropRequest], gts_by_key: dict, images
 
     import torch
 
-    from crt6d.model.crop import square_box_np
+    from crt6d.model.inference import crop_box
     from crt6d.model.train.perturb import perturb_poses
 
     if not requests:
@@ -256,25 +258,23 @@ def init_from_noisy_gt(requests: Sequence[CropRequest], gts_by_key: dict, images
     gt = {(g.scene_id, g.im_id, g.gt_id): g for gl in gts_by_key.values() for g in gl}
     R = torch.from_numpy(np.stack([gt[(r.scene_id, r.im_id, r.gt_id)].R for r in requests])).double()
     t = torch.from_numpy(np.stack([gt[(r.scene_id, r.im_id, r.gt_id)].t for r in requests])).double()
-    box = torch.from_numpy(np.stack([square_box_np(r.bbox, 1.2) for r in requests])).double()
+    box = torch.from_numpy(np.stack([crop_box(r.bbox) for r in requests])).double()
     K = torch.from_numpy(np.stack([images[(r.scene_id, r.im_id)].K for r in requests])).double()
     Rp, tp = perturb_poses(R, t, box, K, s, torch.Generator().manual_seed(seed), *noise)
     return [dataclasses.replace(r, init_R=Rp[i].numpy(), init_t=tp[i].numpy()) for i, r in enumerate(requests)]
 
 
-def run_model(loaded, images: dict, requests: Sequence[CropRequest], n_iter: int | None, batch: int,
-              device: str, progress: bool) -> Predictions:
-    """Crop, batch and run the network over ``requests`` (sorted by image so each image is decoded
-    once). ``images[(scene, im)]`` is a BopImage. Per-image time = its crops' crop time + their share
-    (by count) of each batch's forward time (after one untimed warm-up forward). On CUDA the
-    ``.cpu()`` copy of the outputs synchronises, so the forward time is the real compute time."""
-    import torch
+def run_model(core, images: dict, requests: Sequence[CropRequest], n_iter: int | None, batch: int,
+              progress: bool) -> Predictions:
+    """Crop, batch and run ``requests`` through the inference core (:class:`crt6d.model.inference.
+    InferenceCore`, the code ``crt6d serve`` runs: same crops, tensors, precision and channels_last),
+    sorted by image so each image is decoded once. ``images[(scene, im)]`` is a BopImage. Per-image
+    time = its crops' crop time + their share (by count) of each batch's model time (after the core's
+    untimed warm-up). On CUDA the ``.cpu()`` copy of the outputs synchronises, so the model time is
+    the real compute time."""
+    from crt6d.model.inference import CropInput
 
-    from crt6d.model.crop import crop_image, square_box_np
-
-    model = loaded.model
-    s = int(getattr(model, "input_size", None) or loaded.config.input_size)
-    objects = loaded.objects
+    n = core.n_refiners if n_iter is None else int(n_iter)
     try:
         from tqdm import tqdm
     except ImportError:  # pragma: no cover
@@ -286,51 +286,34 @@ def run_model(loaded, images: dict, requests: Sequence[CropRequest], n_iter: int
     image_size: dict[tuple[int, int], tuple[int, int]] = {}
     bar = tqdm(total=len(requests), desc="eval crops", unit="crop", disable=not progress, file=sys.stderr) if tqdm else None
     cache_key, cache_img = None, None
-    with torch.inference_mode():
-        if requests:  # one untimed warm-up forward so the first image's time excludes lazy init
-            k0 = (requests[order[0]].scene_id, requests[order[0]].im_id)
-            model(torch.zeros(1, 3, s, s, device=device), torch.zeros(1, dtype=torch.long, device=device),
-                  torch.tensor([[s / 2, s / 2, float(s)]], device=device),
-                  torch.as_tensor(images[k0].K, dtype=torch.float32, device=device)[None], None, None, n_iter=n_iter)
-        for b0 in range(0, len(order), batch):
-            idx = order[b0 : b0 + batch]
-            crops, boxes, Ks, obj_idx = [], [], [], []
-            for i in idx:
-                r = requests[i]
-                t0 = time.perf_counter()
-                key = (r.scene_id, r.im_id)
-                if key != cache_key:
-                    cache_key, cache_img = key, images[key].load_rgb()
-                    image_size[key] = (int(cache_img.shape[1]), int(cache_img.shape[0]))
-                box = square_box_np(r.bbox, 1.2)
-                crops.append(crop_image(cache_img, box, s))
-                boxes.append(box)
-                Ks.append(images[key].K)
-                obj_idx.append(objects.index_of(r.obj_id))
-                image_time[key] += time.perf_counter() - t0
+    if requests:  # untimed, so the first image's time excludes lazy initialisation
+        core.warmup((1,))
+    for b0 in range(0, len(order), batch):
+        idx = order[b0 : b0 + batch]
+        crops = []
+        for i in idx:
+            r = requests[i]
             t0 = time.perf_counter()
-            x = torch.from_numpy(np.stack(crops)).to(device).permute(0, 3, 1, 2).float().div_(255.0)
-            init_R = init_t = None
-            if requests[idx[0]].init_R is not None:
-                init_R = torch.as_tensor(np.stack([requests[i].init_R for i in idx]), dtype=torch.float32, device=device)
-                init_t = torch.as_tensor(np.stack([requests[i].init_t for i in idx]), dtype=torch.float32, device=device)
-            out = model(x, torch.as_tensor(obj_idx, dtype=torch.long, device=device),
-                        torch.as_tensor(np.stack(boxes), dtype=torch.float32, device=device),
-                        torch.as_tensor(np.stack(Ks), dtype=torch.float32, device=device),
-                        init_R, init_t, n_iter=n_iter)
-            Rb = out.R.detach().double().cpu().numpy()
-            tb = out.t.detach().double().cpu().numpy()
-            dt = (time.perf_counter() - t0) / len(idx)
-            for j, i in enumerate(idx):
-                R_out[i], t_out[i] = Rb[j], tb[j]
-                image_time[(requests[i].scene_id, requests[i].im_id)] += dt
-            if bar is not None:
-                bar.update(len(idx))
+            key = (r.scene_id, r.im_id)
+            if key != cache_key:
+                cache_key, cache_img = key, images[key].load_rgb()
+                image_size[key] = (int(cache_img.shape[1]), int(cache_img.shape[0]))
+            (crop,), (box,) = core.crop(cache_img, [r.bbox])
+            crops.append(CropInput(crop, core.objects.index_of(r.obj_id), box,
+                                   np.asarray(images[key].K, np.float64), n, r.init_R, r.init_t))
+            image_time[key] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        outs, _ = core.run(crops)
+        dt = (time.perf_counter() - t0) / len(idx)
+        for o, i in zip(outs, idx):
+            R_out[i], t_out[i] = o.R, o.t
+            image_time[(requests[i].scene_id, requests[i].im_id)] += dt
+        if bar is not None:
+            bar.update(len(idx))
     if bar is not None:
         bar.close()
     if not requests:
-        T = (n_iter if n_iter is not None else 0) + 1
-        return Predictions(np.zeros((0, T, 3, 3)), np.zeros((0, T, 3)), {})
+        return Predictions(np.zeros((0, n + 1, 3, 3)), np.zeros((0, n + 1, 3)), {})
     return Predictions(np.stack(R_out), np.stack(t_out), dict(image_time), image_size)
 
 
@@ -524,7 +507,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "(rotation deg per axis, centre in crop sides, log depth), seeded by --seed; "
                         "iteration 0 is then the noisy start, e.g. 15 0.05 0.1")
     p.add_argument("--batch", type=int, default=16, help="crops per forward pass")
-    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:0)")
+    p.add_argument("--device", default="cpu", help="torch device (auto, cpu, cuda, cuda:0)")
+    p.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16", "fp16"),
+                   help="as crt6d serve --precision: auto = bf16 on CPUs with AMX, bf16/fp16 on CUDA, else fp32")
     p.add_argument("--out", type=Path, default=None,
                    help="BOP results CSV of the final iteration; name METHOD_DATASET-SPLIT.csv (warns otherwise)")
     p.add_argument("--csv-per-iteration", action="store_true", help="also write one results CSV per iteration")
@@ -554,11 +539,11 @@ def evaluate(cfg: EvalConfig, log=print) -> dict:
     """Run the whole evaluation; returns the JSON summary (see module docstring)."""
     import torch
 
-    from crt6d.model.checkpoint import load_checkpoint
     from crt6d.model.data.bop import BopDataset
+    from crt6d.model.inference import BOX_SCALE, InferenceCore
 
     ds = BopDataset(cfg.data, cfg.split)
-    loaded = load_checkpoint(str(cfg.checkpoint), device=cfg.device)
+    core, loaded = InferenceCore.from_checkpoint(cfg.checkpoint, device=cfg.device, precision=cfg.precision)
     objects = loaded.objects
     known = set(int(o) for o in objects.obj_ids)
 
@@ -573,10 +558,9 @@ def evaluate(cfg: EvalConfig, log=print) -> dict:
         bboxes = {(im.scene_id, im.im_id, inst.gt_id): inst.bbox_visib for im in images.values() for inst in im.instances}
         requests = gt_requests(gts, valid, bboxes, cfg.box_jitter, cfg.seed)
         boxes_info = {"source": "gt", "field": "bbox_visib", "jitter": cfg.box_jitter, "seed": cfg.seed,
-                      "scale": 1.2}
+                      "scale": BOX_SCALE}
         if cfg.init_gt_noise is not None:
-            s_in = int(getattr(loaded.model, "input_size", None) or loaded.config.input_size)
-            requests = init_from_noisy_gt(requests, groups_gt, images, s_in, cfg.init_gt_noise, cfg.seed)
+            requests = init_from_noisy_gt(requests, groups_gt, images, core.input_size, cfg.init_gt_noise, cfg.seed)
             boxes_info["init"] = {"source": "ground truth + noise (iteration 0 = the noisy start, refine-only)",
                                   "sigma_rot_deg": cfg.init_gt_noise[0], "sigma_xy_crop": cfg.init_gt_noise[1],
                                   "sigma_log_depth": cfg.init_gt_noise[2], "seed": cfg.seed}
@@ -584,7 +568,7 @@ def evaluate(cfg: EvalConfig, log=print) -> dict:
         dets = load_detections(Path(cfg.boxes))
         requests = detection_requests(dets, targets)
         boxes_info = {"source": "detections", "file": str(cfg.boxes), "n_detections_in_file": len(dets),
-                      "selection": "per target, the inst_count best-scored detections", "scale": 1.2}
+                      "selection": "per target, the inst_count best-scored detections", "scale": BOX_SCALE}
 
     # objects for the metrics: the models the BOP toolkit reads (--models, else the dataset's
     # models_eval) when they are the checkpoint's objects, else the checkpoint's own points
@@ -592,7 +576,7 @@ def evaluate(cfg: EvalConfig, log=print) -> dict:
 
     # network
     log(f"eval: {len(images)} images, {len(targets)} targets, {len(requests)} crops, device {cfg.device}")
-    preds = run_model(loaded, images, requests, cfg.iterations, cfg.batch, cfg.device, cfg.progress)
+    preds = run_model(core, images, requests, cfg.iterations, cfg.batch, cfg.progress)
     n_iters = preds.R.shape[1] if len(requests) else (cfg.iterations or 0) + 1
     image_time = {k: preds.image_time.get(k, 0.0) for k in image_keys}
 
@@ -633,7 +617,8 @@ def evaluate(cfg: EvalConfig, log=print) -> dict:
         "checkpoint": str(cfg.checkpoint),
         "data": str(ds.split_root),
         "split": cfg.split,
-        "device": cfg.device,
+        "device": str(core.device),
+        "precision": core.precision,
         "boxes": boxes_info,
         "targets": {"source": st.source, "n_targets": len(targets),
                     "n_valid_gt": sum(len(v) for v in groups_gt.values()),
@@ -693,7 +678,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     cfg = EvalConfig(checkpoint=args.checkpoint, data=args.data, split=args.split, boxes=args.boxes,
                      box_jitter=args.box_jitter, seed=args.seed, iterations=args.iterations, batch=args.batch,
-                     device=args.device, out=args.out, csv_per_iteration=args.csv_per_iteration,
+                     device=args.device, precision=args.precision, out=args.out, csv_per_iteration=args.csv_per_iteration,
                      models=args.models, max_images=args.max_images,
                      progress=not args.no_progress, vsd="off" if args.no_vsd else "auto",
                      init_gt_noise=tuple(args.init_gt_noise) if args.init_gt_noise else None)

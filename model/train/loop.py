@@ -2,7 +2,8 @@
 
 The paper's recipe: the CRT-6D objective (:mod:`.loss`), Ranger (RAdam + Lookahead), lr 1e-4 constant
 then cosine annealing from 85% of training, batch 32 by default, no lower backbone LR; bf16 autocast
-where the hardware supports it (CPUs with AVX512-BF16/AMX, CUDA GPUs with bf16), channels_last.
+where the hardware supports it (the one rule of :func:`crt6d.model.inference.resolve_precision`: CPUs
+with AMX, CUDA GPUs with bf16), channels_last.
 
 Four options leave the paper's recipe, for from-scratch training on a small budget (README):
 ``--optim adamw`` (AdamW without weight decay instead of Ranger), ``--aux W`` (a training-only dense
@@ -40,20 +41,10 @@ DEFAULT_ITERS = 20000  # --iters of a new run
 
 
 def _amp_dtype(choice: str, device):
-    import torch
+    """--amp -> autocast dtype, by the inference core's precision rule ("off" = fp32)."""
+    from crt6d.model.inference import resolve_precision
 
-    if choice == "off":
-        return None
-    if choice in ("bf16", "fp16"):
-        return torch.bfloat16 if choice == "bf16" else torch.float16
-    if device.type == "cuda":
-        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
-    cap = ""
-    try:
-        cap = open("/proc/cpuinfo").read()
-    except OSError:
-        pass
-    return torch.bfloat16 if ("amx_bf16" in cap or "avx512_bf16" in cap) else None
+    return resolve_precision("fp32" if choice == "off" else choice, device)
 
 
 class StreamSampler:

@@ -1,0 +1,285 @@
+"""The one inference path: from an image, a camera and detections (or ready crops) to poses and
+per-iteration trajectories. ``crt6d serve`` (:mod:`crt6d.service.engine`), ``crt6d eval``
+(:mod:`crt6d.model.eval.run`), ``crt6d bench-model`` and :func:`crt6d.model.data.dataset.make_test_input`
+all go through this module, so an evaluation measures exactly the code that is served.
+
+- **Crops** (docs/architecture.md#input-crops): a detection box ``[x, y, w, h]`` becomes the square crop
+  box ``(cx, cy, side = BOX_SCALE * max(w, h))``, resized to ``s x s`` by one affine warp
+  (:func:`crt6d.model.crop.crop_image`).
+- **Tensors**: crops ``[B, s, s, 3]`` uint8 RGB become ``[B, 3, s, s]`` float32 in ``[0, 1]``,
+  channels_last when the core is (the model is then channels_last too).
+- **Precision** (docs/architecture.md#precision): :func:`resolve_precision` is the one rule for
+  serving, evaluation, benchmarks and training: ``auto`` = bf16 autocast on CPUs with AMX
+  (``amx_bf16``), bf16 on CUDA devices that support it (else fp16), fp32 otherwise.
+- **Mixed batches**: one batch may hold crops that want different iteration counts and crops with an
+  initial pose (refine-only). The backbone runs once over the whole batch; the decoder once per start
+  mode (coarse head vs given pose) with that group's largest iteration count, and each crop's
+  trajectory is cut to its own ``n_iter + 1`` poses. The cascade is per crop (no cross-sample ops in
+  eval mode), so iteration k of a longer run equals a run stopped at k.
+- **Warm-up**: :meth:`InferenceCore.dummy_inputs` are the warm-up crops (half of them refine-only), run
+  by :meth:`InferenceCore.warmup` or, in the service, through the batcher.
+
+Everything runs under ``torch.inference_mode``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils import _pytree as pytree
+
+from crt6d.model.crop import crop_image, square_box_np
+
+BOX_SCALE = 1.2  # test-time crop box = 1.2 x max(w, h) of the detection (the paper's enlargement)
+
+PRECISIONS = ("auto", "fp32", "bf16", "fp16")
+PRECISION_NAMES = {None: "fp32", torch.bfloat16: "bf16", torch.float16: "fp16"}
+
+
+# ---------------------------------------------------------------------------------- device / precision
+def cpu_has_amx() -> bool:
+    """The CPU has AMX bf16 tile instructions (where bf16 GEMM is several times fp32)."""
+    try:
+        return "amx_bf16" in Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+
+
+def resolve_device(device: str, local_rank: int | None = None) -> torch.device:
+    """``auto`` = CUDA when available, else CPU. ``local_rank`` (distributed training) picks the GPU."""
+    cuda = "cuda" if local_rank is None else f"cuda:{local_rank}"
+    if device == "auto":
+        return torch.device(cuda if torch.cuda.is_available() else "cpu")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise RuntimeError(f"device {device} asked for but no CUDA device is available")
+    return torch.device(cuda if device == "cuda" else device)
+
+
+def resolve_precision(precision: str, device: torch.device | str) -> torch.dtype | None:
+    """The autocast dtype for ``precision`` (auto, fp32, bf16, fp16) on ``device``; None = fp32."""
+    device = torch.device(device)
+    if precision == "fp32":
+        return None
+    if precision == "bf16":
+        return torch.bfloat16
+    if precision == "fp16":
+        return torch.float16
+    if precision != "auto":
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    if device.type == "cuda":
+        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+    return torch.bfloat16 if (device.type == "cpu" and cpu_has_amx()) else None
+
+
+def autocast(device: torch.device, dtype: torch.dtype | None):
+    """Autocast context for ``dtype`` (None: autocast off, fp32)."""
+    if dtype is None:
+        return torch.autocast(device.type, enabled=False)
+    return torch.autocast(device.type, dtype=dtype)
+
+
+# ------------------------------------------------------------------------------------------ crops
+def crop_box(bbox_xywh, scale: float = BOX_SCALE) -> np.ndarray:
+    """Detection box (x, y, w, h) -> square crop box (cx, cy, side) [3] float64."""
+    return square_box_np(bbox_xywh, scale)
+
+
+def crop_detections(image: np.ndarray, bboxes, s: int, scale: float = BOX_SCALE) -> tuple[list[np.ndarray], np.ndarray]:
+    """image HxWx3 uint8, bboxes [N,4] xywh -> N crops [s,s,3] uint8 and crop boxes [N,3] (cx, cy, side)."""
+    bboxes = np.asarray(bboxes, np.float64).reshape(-1, 4)
+    if len(bboxes) == 0:
+        return [], np.zeros((0, 3))
+    boxes = np.stack([crop_box(b, scale) for b in bboxes])
+    return [crop_image(image, tuple(b), s) for b in boxes], boxes
+
+
+def pack_images(crops, device: torch.device | str = "cpu", channels_last: bool = True) -> torch.Tensor:
+    """[B,s,s,3] uint8 RGB (array or list) -> [B,3,s,s] float32 in [0,1] on ``device``."""
+    x = torch.from_numpy(np.ascontiguousarray(np.stack(list(crops)) if not isinstance(crops, np.ndarray) else crops))
+    x = x.to(device).permute(0, 3, 1, 2).float().div_(255.0)
+    return x.contiguous(memory_format=torch.channels_last) if channels_last else x.contiguous()
+
+
+@dataclasses.dataclass
+class CropInput:
+    """One crop for the model: ``crop`` [s,s,3] uint8 RGB, ``obj_idx`` (index into the model's object
+    set), ``box`` [3] (cx, cy, side) and ``K`` [3,3] in full-image pixels, ``n_iter`` refinements,
+    optional refine-only start ``init_R`` [3,3] / ``init_t`` [3] mm, ``keypoints``: return the
+    projected keypoints. Anything with these attributes is accepted (the service's CropJob is one)."""
+
+    crop: np.ndarray
+    obj_idx: int
+    box: np.ndarray
+    K: np.ndarray
+    n_iter: int
+    init_R: np.ndarray | None = None
+    init_t: np.ndarray | None = None
+    keypoints: bool = False
+
+
+@dataclasses.dataclass
+class CropOutput:
+    """R [T,3,3] float64, t [T,3] mm, T = n_iter + 1 (index 0 = coarse or the given pose); kp2d
+    [T,K,2] full-image px when asked."""
+
+    R: np.ndarray
+    t: np.ndarray
+    kp2d: np.ndarray | None = None
+
+
+@dataclasses.dataclass
+class BatchTiming:
+    backbone_s: float  # model.encode
+    refiners_s: float  # model.decode (coarse head + cascade), all groups
+    total_s: float  # tensors in + encode + decode + results out
+
+
+class InferenceCore:
+    """The model on its device with its input/output conversion, precision and warm-up."""
+
+    def __init__(self, model: torch.nn.Module, objects, device: torch.device | str = "cpu",
+                 precision: str | torch.dtype | None = "auto", channels_last: bool = True) -> None:
+        self.device = torch.device(device)
+        self.autocast_dtype = (resolve_precision(precision, self.device) if isinstance(precision, str)
+                               else precision)
+        self.channels_last = bool(channels_last)
+        model = model.to(self.device).eval()
+        self.model = model.to(memory_format=torch.channels_last) if channels_last else model
+        self.objects = objects
+        self.input_size = int(model.input_size)
+        self.n_refiners = len(model.refiners)
+        self._id_to_index = {int(o): i for i, o in enumerate(objects.obj_ids)}
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, device: str = "auto", precision: str = "auto",
+                        channels_last: bool = True) -> tuple["InferenceCore", object]:
+        """Load ``path``; returns (core, the :class:`crt6d.model.checkpoint.Loaded` record)."""
+        from crt6d.model.checkpoint import load_checkpoint
+
+        dev = resolve_device(device)
+        loaded = load_checkpoint(path, device=str(dev))
+        return cls(loaded.model, loaded.objects, dev, precision, channels_last), loaded
+
+    @property
+    def precision(self) -> str:
+        return PRECISION_NAMES[self.autocast_dtype]
+
+    def object_index(self, obj_id: int) -> int | None:
+        return self._id_to_index.get(int(obj_id))
+
+    # ----------------------------------------------------------------------------------- inputs
+    def crop(self, image: np.ndarray, bboxes) -> tuple[list[np.ndarray], np.ndarray]:
+        """image HxWx3 uint8, bboxes [N,4] xywh -> N crops [s,s,3] uint8 and boxes [N,3]."""
+        return crop_detections(image, bboxes, self.input_size)
+
+    def inputs(self, image: np.ndarray, K, obj_ids: Sequence[int], bboxes, n_iter: int | None = None,
+               init_poses: Sequence[tuple[np.ndarray, np.ndarray] | None] | None = None) -> list[CropInput]:
+        """The crops of one image's detections, ready for :meth:`run` (``n_iter`` None = every refiner)."""
+        crops, boxes = self.crop(image, bboxes)
+        n = self.n_refiners if n_iter is None else int(n_iter)
+        K = np.asarray(K, np.float64)
+        out = []
+        for i, (c, b) in enumerate(zip(crops, boxes)):
+            idx = self.object_index(obj_ids[i])
+            if idx is None:
+                raise KeyError(f"unknown obj_id {obj_ids[i]}; known: {list(self.objects.obj_ids)}")
+            init = init_poses[i] if init_poses is not None else None
+            out.append(CropInput(c, idx, b, K, n, None if init is None else init[0], None if init is None else init[1]))
+        return out
+
+    def dummy_inputs(self, batch: int) -> list[CropInput]:
+        """Warm-up crops: mid-grey, a plausible box and camera, every refiner; odd ones refine-only."""
+        s = self.input_size
+        crop = np.full((s, s, 3), 127, np.uint8)
+        K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+        box = np.array([320.0, 240.0, 200.0])
+        return [CropInput(crop, 0, box, K, self.n_refiners,
+                          np.eye(3) if i % 2 else None, np.array([0.0, 0.0, 800.0]) if i % 2 else None)
+                for i in range(batch)]
+
+    def warmup(self, batch_sizes: Sequence[int] = (1, 2)) -> None:
+        """Run the warm-up crops once per batch size (first-call allocations, autotuning)."""
+        for b in batch_sizes:
+            self.run(self.dummy_inputs(b))
+
+    # ------------------------------------------------------------------------------------ model
+    def autocast(self):
+        return autocast(self.device, self.autocast_dtype)
+
+    def sync(self) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+
+    def pack(self, crops) -> torch.Tensor:
+        return pack_images(crops, self.device, self.channels_last)
+
+    def encode(self, images: torch.Tensor):
+        with torch.inference_mode(), self.autocast():
+            return self.model.encode(images)
+
+    def decode(self, feats, obj_idx, box, K, init_R=None, init_t=None, n_iter: int | None = None):
+        with torch.inference_mode(), self.autocast():
+            return self.model.decode(feats, obj_idx, box, K, init_R=init_R, init_t=init_t, n_iter=n_iter)
+
+    def _tensor(self, arrays, dtype=torch.float32) -> torch.Tensor:
+        return torch.from_numpy(np.stack([np.asarray(a) for a in arrays]).astype(np.float32)).to(self.device, dtype)
+
+    def run(self, crops: Sequence[CropInput]) -> tuple[list[CropOutput], BatchTiming]:
+        """Run the model on one batch of crops (see the module docstring for mixed batches)."""
+        t0 = time.monotonic()
+        dev = self.device
+        B = len(crops)
+        with torch.inference_mode():
+            images = self.pack([c.crop for c in crops])
+            obj_idx = torch.tensor([int(c.obj_idx) for c in crops], dtype=torch.long, device=dev)
+            box = self._tensor([c.box for c in crops])
+            K = self._tensor([c.K for c in crops])
+            feats = self.encode(images)
+            self.sync()
+            t1 = time.monotonic()
+            refine = np.array([c.init_R is not None for c in crops])
+            outs: list[CropOutput | None] = [None] * B
+            for mode in (False, True):
+                idx = np.flatnonzero(refine == mode)
+                if len(idx) == 0:
+                    continue
+                sel = None if len(idx) == B else torch.from_numpy(idx).to(dev)
+                take = (lambda x: x) if sel is None else (lambda x, sel=sel: _index_batch(x, sel, B))
+                init_R = init_t = None
+                if mode:
+                    init_R = self._tensor([crops[i].init_R for i in idx])
+                    init_t = self._tensor([crops[i].init_t for i in idx])
+                n_iter = max(int(crops[i].n_iter) for i in idx)
+                out = self.decode(take(feats), take(obj_idx), take(box), take(K), init_R, init_t, n_iter)
+                R = out.R.float().cpu().numpy().astype(np.float64)
+                t = out.t.float().cpu().numpy().astype(np.float64)
+                want_kp = any(crops[i].keypoints for i in idx) and out.kp2d is not None
+                kp = out.kp2d.float().cpu().numpy() if want_kp else None
+                for row, i in enumerate(idx):
+                    T = int(crops[i].n_iter) + 1
+                    outs[i] = CropOutput(R[row, :T], t[row, :T],
+                                         kp[row, :T] if (kp is not None and crops[i].keypoints) else None)
+            t2 = time.monotonic()
+        return outs, BatchTiming(backbone_s=t1 - t0, refiners_s=t2 - t1, total_s=time.monotonic() - t0)
+
+    def estimate(self, image: np.ndarray, K, obj_ids: Sequence[int], bboxes, n_iter: int | None = None,
+                 init_poses=None) -> list[CropOutput]:
+        """One image's detections in one batch: crops, model, trajectories."""
+        crops = self.inputs(image, K, obj_ids, bboxes, n_iter, init_poses)
+        return self.run(crops)[0] if crops else []
+
+
+def _index_batch(tree, sel: torch.Tensor, batch: int):
+    """Select rows ``sel`` of every tensor in a pytree whose first dimension is the batch."""
+
+    def pick(x):
+        if isinstance(x, torch.Tensor) and x.dim() > 0 and x.shape[0] == batch:
+            return x.index_select(0, sel)
+        return x
+
+    return pytree.tree_map(pick, tree)
