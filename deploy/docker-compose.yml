@@ -6,11 +6,11 @@
 # REST http://localhost:8080 (OpenAPI at /docs), gRPC localhost:50051, Prometheus http://localhost:9090,
 # Grafana http://localhost:3000 (admin / admin; dashboard "CRT-6D Serve" is provisioned).
 # Both service variants answer as `service` on the compose network, the name Prometheus scrapes.
-# Server flags: the `command` below (see `crt6d serve --help`); a trained checkpoint: mount it and add
-# --checkpoint /models/<file>.safetensors.
+# Server settings: the CRT6D_* variables in `environment` below (every `crt6d serve` flag has one, see
+# `crt6d serve --help`); a trained checkpoint: mount it and add CRT6D_CHECKPOINT: /models/<file>.safetensors.
 # Security: the token file (one bearer token per line) and the TLS certificate come in as compose secrets
 # (files next to this one, never committed): create ./secrets/tokens.txt, ./secrets/server.pem and
-# ./secrets/server.key (and ./secrets/ca.pem for mutual TLS, with --tls-client-ca /run/secrets/crt6d_client_ca).
+# ./secrets/server.key (and ./secrets/ca.pem for mutual TLS, with CRT6D_TLS_CLIENT_CA: /run/secrets/crt6d_client_ca).
 # Clients then use https:// and grpcs:// with --ca and --token (or CRT6D_TOKEN). The health check stays
 # open (/readyz needs no token).
 
@@ -22,14 +22,21 @@ x-service: &service
   ports:
     - "8080:8080"
     - "50051:50051"
-  # SIGTERM drains: readiness off, in-flight requests finish within --grace-s (10 s), then exit
+  # SIGTERM drains: readiness off, in-flight requests finish within CRT6D_GRACE_S (10 s), then exit
   stop_signal: SIGTERM
   stop_grace_period: 20s
-  command: >-
-    crt6d serve --host 0.0.0.0 --http-port 8080 --grpc-port 50051
-    --max-batch-size 16 --max-delay-ms 5 --max-queue 256 --grace-s 10
-    --auth-token-file /run/secrets/crt6d_tokens
-    --tls-cert /run/secrets/crt6d_tls_cert --tls-key /run/secrets/crt6d_tls_key
+  command: ["crt6d", "serve"]
+  environment:
+    CRT6D_HOST: 0.0.0.0
+    CRT6D_HTTP_PORT: "8080"
+    CRT6D_GRPC_PORT: "50051"
+    CRT6D_MAX_BATCH_SIZE: "16"
+    CRT6D_MAX_DELAY_MS: "5"
+    CRT6D_MAX_QUEUE: "256"
+    CRT6D_GRACE_S: "10"
+    CRT6D_AUTH_TOKEN_FILE: /run/secrets/crt6d_tokens
+    CRT6D_TLS_CERT: /run/secrets/crt6d_tls_cert
+    CRT6D_TLS_KEY: /run/secrets/crt6d_tls_key
   secrets: [crt6d_tokens, crt6d_tls_cert, crt6d_tls_key]
   tmpfs:
     - /tmp:size=256m

@@ -1,34 +1,51 @@
-"""Typed, validated, immutable configuration of the pose service (built once in ``main()`` or by tests)."""
+"""Typed, validated, immutable settings of the pose service: the one place they are defined.
+
+Every field is settable three ways, first found wins: a ``crt6d serve`` flag (``--http-port``; generated
+from the fields by :func:`crt6d.service.main.build_parser`, help text = the field's description), an
+environment variable ``CRT6D_<FIELD>`` (``CRT6D_HTTP_PORT=8080``; booleans ``true``/``false``, an
+optional number ``none``), the default below. Sizes are in crops, bytes and pixels; times in seconds
+unless the name says ``_ms``.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+ENV_PREFIX = "CRT6D_"
 
 
-class ServiceConfig(BaseModel):
-    """Everything ``crt6d serve`` can be told. Sizes are in crops, bytes and pixels; times in seconds
-    unless the name says ``_ms``."""
+class ServiceConfig(BaseSettings):
+    """Everything ``crt6d serve`` can be told (flags, ``CRT6D_*`` variables, or keyword arguments)."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = SettingsConfigDict(frozen=True, extra="forbid", env_prefix=ENV_PREFIX,
+                                      env_parse_none_str="none", case_sensitive=False)
+
+    @classmethod
+    def settings_customise_sources(cls, settings_cls, init_settings, env_settings, dotenv_settings,
+                                   file_secret_settings):
+        return (init_settings, env_settings)  # keyword arguments (the flags), then CRT6D_* variables
 
     # model / engine
     checkpoint: Path | None = Field(None, description="checkpoint file; None = the bundled default")
-    device: Literal["auto", "cpu", "cuda"] = "auto"
+    device: Literal["auto", "cpu", "cuda"] = Field("auto", description="torch device; auto = CUDA when available")
     precision: Literal["auto", "fp32", "bf16", "fp16"] = Field(
         "auto", description="auto: bf16 on CPUs with AMX, bf16 (or fp16) on CUDA, else fp32"
     )
-    channels_last: bool = True
+    channels_last: bool = Field(True, description="channels_last memory format for the model and its inputs")
     torch_threads: int | None = Field(None, ge=1, description="torch intra-op threads (None = torch default)")
-    warmup: bool = True
+    warmup: bool = Field(True, description="run warm-up batches through the batcher before turning ready")
 
     # transports
-    host: str = "0.0.0.0"
+    host: str = Field("0.0.0.0", description="address both servers bind")
     http_port: int = Field(8080, ge=0, le=65535, description="0 = pick a free port")
     grpc_port: int = Field(50051, ge=0, le=65535, description="0 = pick a free port")
-    grpc_max_message_bytes: int = Field(64 * 1024 * 1024, ge=1024)
+    grpc_max_message_bytes: int = Field(
+        64 * 1024 * 1024, ge=1024, description="upper bound of a gRPC message (the image limits may lower it)"
+    )
     stream_max_inflight: int = Field(8, ge=1, description="frames of one gRPC stream processed at once")
     grpc_max_concurrent_rpcs: int = Field(
         64, ge=1, description="gRPC calls (streams included) served at once; more get RESOURCE_EXHAUSTED"
@@ -56,18 +73,21 @@ class ServiceConfig(BaseModel):
     )
 
     # request limits
-    max_image_bytes: int = Field(16 * 1024 * 1024, ge=1)
-    max_image_pixels: int = Field(4096 * 4096, ge=1)
-    max_detections: int = Field(64, ge=1)
+    max_image_bytes: int = Field(16 * 1024 * 1024, ge=1, description="largest encoded image (or raw RGB) accepted")
+    max_image_pixels: int = Field(4096 * 4096, ge=1, description="largest width x height accepted (read from the header)")
+    max_detections: int = Field(64, ge=1, description="detections per request")
     max_iterations: int | None = Field(
         None, ge=0, description="upper bound of options.iterations (None = the model's refiner count)"
     )
     rotation_tolerance: float = Field(1e-3, gt=0.0, description="max |R^T R - I| entry of an initial R")
     default_deadline_ms: float | None = Field(None, gt=0.0, description="deadline of requests that set none")
-    max_deadline_ms: float = Field(600_000.0, gt=0.0)
+    max_deadline_ms: float = Field(600_000.0, gt=0.0, description="largest options.deadline_ms accepted")
 
     # shutdown
     grace_s: float = Field(10.0, ge=0.0, description="SIGTERM: time allowed for in-flight work")
+    log_level: Literal["debug", "info", "warning", "error", "critical"] = Field(
+        "info", description="log level of the crt6d.service loggers"
+    )
 
     @model_validator(mode="after")
     def _check(self) -> "ServiceConfig":

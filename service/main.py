@@ -24,67 +24,55 @@ import os
 import signal
 import sys
 import time
+import typing
 from pathlib import Path
 
 from pydantic import ValidationError
 
-from crt6d.service.config import ServiceConfig
+from crt6d.service.config import ENV_PREFIX, ServiceConfig
 
 log = logging.getLogger("crt6d.service")
 
 
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def env_name(name: str) -> str:
+    """The environment variable of a ServiceConfig field: ``http_port`` -> ``CRT6D_HTTP_PORT``."""
+    return ENV_PREFIX + name.upper()
+
+
 def build_parser() -> argparse.ArgumentParser:
-    d = ServiceConfig()
-    p = argparse.ArgumentParser(prog="crt6d serve", description="Run the CRT-6D pose service (REST + gRPC).")
-    p.add_argument("--checkpoint", type=Path, default=None, help="checkpoint (default: the bundled one)")
-    p.add_argument("--host", default=d.host)
-    p.add_argument("--http-port", type=int, default=d.http_port)
-    p.add_argument("--grpc-port", type=int, default=d.grpc_port)
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=d.device)
-    p.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default=d.precision)
-    p.add_argument("--max-batch-size", type=int, default=d.max_batch_size, help="crops per model call")
-    p.add_argument("--max-delay-ms", type=float, default=d.max_delay_ms, help="max wait of the oldest crop")
-    p.add_argument("--max-queue", type=int, default=d.max_queue, help="queued crops before 429")
-    p.add_argument("--max-image-bytes", type=int, default=d.max_image_bytes)
-    p.add_argument("--max-image-pixels", type=int, default=d.max_image_pixels)
-    p.add_argument("--max-detections", type=int, default=d.max_detections)
-    p.add_argument("--default-deadline-ms", type=float, default=d.default_deadline_ms)
-    p.add_argument("--torch-threads", type=int, default=d.torch_threads)
-    p.add_argument("--grace-s", type=float, default=d.grace_s, help="SIGTERM: seconds for in-flight work")
-    p.add_argument("--max-decode-queue", type=int, default=d.max_decode_queue,
-                   help="requests waiting for or in decoding before 429")
-    p.add_argument("--grpc-max-concurrent-rpcs", type=int, default=d.grpc_max_concurrent_rpcs,
-                   help="gRPC calls served at once (streams included); more get RESOURCE_EXHAUSTED")
-    p.add_argument("--http-max-concurrent-requests", type=int, default=d.http_max_concurrent_requests,
-                   help="REST estimate requests at once; more get 429")
-    p.add_argument("--stream-max-inflight", type=int, default=d.stream_max_inflight,
-                   help="frames of one gRPC stream processed at once")
-    s = p.add_argument_group("security")
-    s.add_argument("--tls-cert", type=Path, default=None, metavar="PEM", help="server certificate (chain): TLS on both ports")
-    s.add_argument("--tls-key", type=Path, default=None, metavar="PEM", help="private key of --tls-cert")
-    s.add_argument("--tls-client-ca", type=Path, default=None, metavar="PEM",
-                   help="CA bundle: require client certificates signed by it (mutual TLS)")
-    s.add_argument("--auth-token-file", type=Path, default=None, metavar="FILE",
-                   help="bearer tokens, one per line; every call but /healthz, /readyz, /metrics and gRPC health needs one")
-    s.add_argument("--metrics-auth", action="store_true", help="/metrics needs a token too")
-    p.add_argument("--no-warmup", action="store_true")
-    p.add_argument("--log-level", default="info")
+    """``crt6d serve``'s flags, one per ServiceConfig field (generated: names, choices, help, defaults).
+
+    A flag left out is absent from the namespace (not its default), so the ``CRT6D_*`` variable or the
+    field's default applies; the values go to ServiceConfig as given and are validated there."""
+    p = argparse.ArgumentParser(
+        prog="crt6d serve", description="Run the CRT-6D pose service (REST + gRPC).",
+        epilog=f"Every flag is also an environment variable {ENV_PREFIX}<FLAG NAME> (e.g. {ENV_PREFIX}HTTP_PORT=8080, "
+               f"{ENV_PREFIX}WARMUP=false); a flag given on the command line wins over the variable.",
+    )
+    for name, field in ServiceConfig.model_fields.items():
+        default = field.get_default()
+        help_text = f"{field.description} (default: {default}; env {env_name(name)})"
+        kind = typing.get_origin(field.annotation)
+        args = typing.get_args(field.annotation)
+        if field.annotation is bool:
+            p.add_argument(_flag(name), action=argparse.BooleanOptionalAction, default=argparse.SUPPRESS,
+                           help=help_text)
+        elif kind is typing.Literal:
+            p.add_argument(_flag(name), choices=args, default=argparse.SUPPRESS, help=help_text)
+        else:
+            base = next((a for a in args if a is not type(None)), field.annotation) if args else field.annotation
+            metavar = {int: "N", float: "X", Path: "PATH"}.get(base, "STR")
+            p.add_argument(_flag(name), metavar=metavar, default=argparse.SUPPRESS, help=help_text)
     return p
 
 
 def config_from_args(args: argparse.Namespace) -> ServiceConfig:
-    return ServiceConfig(
-        checkpoint=args.checkpoint, host=args.host, http_port=args.http_port, grpc_port=args.grpc_port,
-        device=args.device, precision=args.precision, max_batch_size=args.max_batch_size,
-        max_delay_ms=args.max_delay_ms, max_queue=args.max_queue, max_image_bytes=args.max_image_bytes,
-        max_image_pixels=args.max_image_pixels, max_detections=args.max_detections,
-        default_deadline_ms=args.default_deadline_ms, torch_threads=args.torch_threads,
-        grace_s=args.grace_s, warmup=not args.no_warmup, max_decode_queue=args.max_decode_queue,
-        grpc_max_concurrent_rpcs=args.grpc_max_concurrent_rpcs,
-        http_max_concurrent_requests=args.http_max_concurrent_requests, stream_max_inflight=args.stream_max_inflight,
-        tls_cert=args.tls_cert, tls_key=args.tls_key, tls_client_ca=args.tls_client_ca,
-        auth_token_file=args.auth_token_file, metrics_auth=args.metrics_auth,
-    )
+    """The given flags over the ``CRT6D_*`` environment over the defaults (raises ValidationError)."""
+    return ServiceConfig(**vars(args))
 
 
 class Runner:
@@ -206,12 +194,13 @@ async def serve(config: ServiceConfig) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         config = config_from_args(args)
     except ValidationError as exc:
-        print(f"crt6d serve: invalid configuration:\n{exc}", file=sys.stderr)
+        print(f"crt6d serve: invalid configuration (flags and {ENV_PREFIX}* variables):\n{exc}", file=sys.stderr)
         return 2
+    logging.basicConfig(level=config.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    log.info("settings: %s", config.model_dump_json(exclude={"auth_token_file"}))
     for path in (config.tls_cert, config.tls_key, config.tls_client_ca, config.auth_token_file):
         if path is not None and not Path(path).is_file():
             print(f"crt6d serve: {path} is not a readable file", file=sys.stderr)

@@ -16,7 +16,6 @@ sys.path.insert(0, str(_Path(__file__).resolve().parent))
 import json
 import os
 import re
-import shlex
 import shutil
 import subprocess
 import urllib.request
@@ -95,6 +94,20 @@ def check_serve_args(argv: list[str]) -> None:
     main = serve_parser()
     args = main.build_parser().parse_args(argv)
     main.config_from_args(args)  # raises on an invalid configuration
+
+
+def check_serve_env(env: dict, argv: list[str] | None = None):
+    """``env`` holds only ``crt6d serve`` settings (CRT6D_<FIELD>) and, with ``argv``, builds a valid config."""
+    main = serve_parser()
+    from crt6d.service.config import ServiceConfig
+
+    fields = {main.env_name(n) for n in ServiceConfig.model_fields}
+    assert set(env) <= fields, f"not serve settings: {sorted(set(env) - fields)}"
+    from unittest import mock
+
+    clean = {k: v for k, v in os.environ.items() if not k.startswith("CRT6D_")}
+    with mock.patch.dict(os.environ, {**clean, **{k: str(v) for k, v in env.items()}}, clear=True):
+        return main.config_from_args(main.build_parser().parse_args(argv or []))
 
 
 # ---------------------------------------------------------------------------------------------- prometheus
@@ -185,11 +198,10 @@ def test_compose_file():
     for name in ("service", "service-cpu"):
         svc = services[name]
         assert set(svc["ports"]) == {"8080:8080", "50051:50051"}, name
-        argv = shlex.split(svc["command"])
-        assert argv[:2] == ["crt6d", "serve"]
-        check_serve_args(argv[2:]) if _server_importable() else None
-        flags = dict(zip(argv[2::2], argv[3::2]))
-        assert flags["--http-port"] == port and flags["--grpc-port"] == "50051"
+        assert svc["command"] == ["crt6d", "serve"], "settings go in environment (CRT6D_*), not flags"
+        env = {k: str(v) for k, v in svc["environment"].items()}
+        check_serve_env(env) if _server_importable() else None
+        assert env["CRT6D_HTTP_PORT"] == port and env["CRT6D_GRPC_PORT"] == "50051"
         aliases = {name} | set((svc.get("networks") or {}).get("default", {}).get("aliases", []))
         assert host in aliases, f"prometheus scrapes {host}, {name} answers as {aliases}"
         build = svc["build"]
@@ -242,14 +254,17 @@ def test_k8s_manifests():
     assert spec["terminationGracePeriodSeconds"] <= float(pre[1]) + grace + 15
     # non-root, like the image
     assert spec["securityContext"]["runAsNonRoot"] is True and spec["securityContext"]["runAsUser"] == 10001
-    # args: every $(VAR) comes from the ConfigMap, every ConfigMap key is used, and crt6d serve accepts them
+    # settings: the ConfigMap (envFrom) and the container's CRT6D_* env are crt6d serve's own variables,
+    # no flags; crt6d serve accepts them; the ports are the container's
     assert c["envFrom"][0]["configMapRef"]["name"] == cm["metadata"]["name"]
-    args = " ".join(c["args"])
-    used = set(re.findall(r"\$\(([A-Z0-9_]+)\)", args))
-    assert used == set(cm["data"]), (used ^ set(cm["data"]))
-    assert c["command"] == ["crt6d", "serve"]
+    assert c["command"] == ["crt6d", "serve"] and not c.get("args")
+    assert "$(" not in json.dumps(c)
+    env = {**cm["data"], **{e["name"]: e["value"] for e in c["env"] if e["name"].startswith("CRT6D_")}}
+    assert all(k.startswith("CRT6D_") for k in cm["data"])
+    assert env["CRT6D_HTTP_PORT"] == "8080" and env["CRT6D_GRPC_PORT"] == "50051"
     if _server_importable():
-        check_serve_args([re.sub(r"\$\(([A-Z0-9_]+)\)", lambda m: cm["data"][m.group(1)], a) for a in c["args"]])
+        cfg = check_serve_env(env)
+        assert cfg.max_batch_size == int(cm["data"]["CRT6D_MAX_BATCH_SIZE"]) and cfg.device == cm["data"]["CRT6D_DEVICE"]
     # services route both ports to the pods
     main = next(s for s in services if s["metadata"]["name"] == "crt6d")
     assert main["spec"]["selector"].items() <= labels.items()

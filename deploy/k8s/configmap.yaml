@@ -1,6 +1,6 @@
-# Server flags of `crt6d serve` as environment variables; deployment.yaml passes each one to the
-# matching flag ($(VAR) expansion in args). tests/test_deploy.py parses the resulting command line with
-# crt6d serve's own argument parser.
+# Settings of `crt6d serve` as its own environment variables (CRT6D_<SETTING>; every flag has one, see
+# crt6d serve --help); deployment.yaml loads them with envFrom. tests/test_deploy.py validates them with
+# the server's settings model.
 apiVersion: v1
 kind: ConfigMap
 metadata:

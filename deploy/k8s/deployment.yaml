@@ -7,12 +7,12 @@
 #   kubectl create secret generic crt6d-auth --from-file=tokens=./tokens.txt    # bearer tokens, one per line
 #   kubectl create secret tls crt6d-tls --cert=server.pem --key=server.key      # optional, see below
 #   kubectl create secret generic crt6d-client-ca --from-file=ca.pem=./ca.pem   # optional: mutual TLS
-# The token file is required (--auth-token-file): every call but /healthz, /readyz, /metrics and the gRPC
+# The token file is required (CRT6D_AUTH_TOKEN_FILE): every call but /healthz, /readyz, /metrics and the gRPC
 # health service needs "Authorization: Bearer <token>" (gRPC: authorization metadata).
 # TLS: the kubelet's native gRPC probes speak plaintext, so with the probes below TLS is terminated in
-# front of the pod (ingress / mesh). To serve TLS from the pod itself, uncomment the --tls-* args and
+# front of the pod (ingress / mesh). To serve TLS from the pod itself, uncomment the CRT6D_TLS_* variables and
 # switch the probes to httpGet {path: /readyz, port: http, scheme: HTTPS} (the kubelet does not verify
-# certificates; with --tls-client-ca, i.e. mutual TLS, use an exec probe that presents a client cert).
+# certificates; with CRT6D_TLS_CLIENT_CA, i.e. mutual TLS, use an exec probe that presents a client cert).
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -55,30 +55,19 @@ spec:
           image: crt6d:gpu   # push the image built from ../../Dockerfile and set its registry path here
           imagePullPolicy: IfNotPresent
           command: ["crt6d", "serve"]
-          args:
-            - --host=0.0.0.0
-            - --http-port=8080
-            - --grpc-port=50051
-            - --device=$(CRT6D_DEVICE)
-            - --precision=$(CRT6D_PRECISION)
-            - --max-batch-size=$(CRT6D_MAX_BATCH_SIZE)
-            - --max-delay-ms=$(CRT6D_MAX_DELAY_MS)
-            - --max-queue=$(CRT6D_MAX_QUEUE)
-            - --max-image-bytes=$(CRT6D_MAX_IMAGE_BYTES)
-            - --max-detections=$(CRT6D_MAX_DETECTIONS)
-            - --grace-s=$(CRT6D_GRACE_S)
-            - --log-level=$(CRT6D_LOG_LEVEL)
-            - --max-decode-queue=$(CRT6D_MAX_DECODE_QUEUE)
-            - --grpc-max-concurrent-rpcs=$(CRT6D_GRPC_MAX_CONCURRENT_RPCS)
-            - --http-max-concurrent-requests=$(CRT6D_HTTP_MAX_CONCURRENT_REQUESTS)
-            - --auth-token-file=/etc/crt6d/auth/tokens
-            # - --tls-cert=/etc/crt6d/tls/tls.crt
-            # - --tls-key=/etc/crt6d/tls/tls.key
-            # - --tls-client-ca=/etc/crt6d/client-ca/ca.pem
+          # settings: every CRT6D_* variable is a `crt6d serve` setting (crt6d serve --help); the tunables
+          # come from the ConfigMap, the ones this manifest depends on are set here
           envFrom:
             - configMapRef:
                 name: crt6d-config
           env:
+            - {name: CRT6D_HOST, value: 0.0.0.0}
+            - {name: CRT6D_HTTP_PORT, value: "8080"}
+            - {name: CRT6D_GRPC_PORT, value: "50051"}
+            - {name: CRT6D_AUTH_TOKEN_FILE, value: /etc/crt6d/auth/tokens}
+            # - {name: CRT6D_TLS_CERT, value: /etc/crt6d/tls/tls.crt}
+            # - {name: CRT6D_TLS_KEY, value: /etc/crt6d/tls/tls.key}
+            # - {name: CRT6D_TLS_CLIENT_CA, value: /etc/crt6d/client-ca/ca.pem}
             # the root filesystem is read-only: caches go to the /tmp emptyDir
             - {name: HOME, value: /tmp}
             - {name: XDG_CACHE_HOME, value: /tmp/.cache}
