@@ -24,7 +24,7 @@ Every error a client method raises derives from :class:`CRT6DError`::
         └── InternalError         500 and any other 5xx / INTERNAL, UNKNOWN, DATA_LOSS
 
 :data:`STATUS_TABLE` is the single mapping from HTTP statuses and gRPC codes to these classes; the
-service's own error table (DESIGN.md §5) is a subset of it. ``tests/test_client_errors.py`` checks that
+service's own error table (docs/architecture.md#errors) is a subset of it. ``tests/test_client_errors.py`` checks that
 every gRPC code and every HTTP 4xx/5xx status resolves to a class.
 
 A gRPC ``RESOURCE_EXHAUSTED`` is ambiguous (413 and 429 share it). The service disambiguates with

@@ -17,6 +17,7 @@ from typing import AsyncIterable, AsyncIterator, Iterable, Iterator, Mapping, Se
 
 import grpc
 import numpy as np
+from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from crt6d.proto.crt6d.v1 import pose_pb2 as pb
 from crt6d.proto.crt6d.v1 import pose_service_pb2_grpc as pb_grpc
@@ -190,47 +191,13 @@ def _channel_args(tls: TLSConfig | None, options: Sequence[tuple[str, object]]) 
     return args + list(options)
 
 
-# grpc.health.v1 without the grpcio-health-checking package (a server extra): the two messages are tiny.
-HEALTH_CHECK_METHOD = "/grpc.health.v1.Health/Check"
-HEALTH_SERVING = 1
+# grpc.health.v1 through grpcio-health-checking (a base dependency: it needs only grpcio and protobuf)
+HEALTH_SERVING = health_pb2.HealthCheckResponse.SERVING
 
 
-def _encode_health_request(service: str) -> bytes:
-    data = service.encode()
-    if not data:
-        return b""
-    n, out = len(data), bytearray(b"\x0a")  # field 1, length-delimited
-    while n >= 0x80:
-        out.append((n & 0x7F) | 0x80)
-        n >>= 7
-    out.append(n)
-    return bytes(out) + data
-
-
-def _decode_health_status(data: bytes) -> int:
-    """``HealthCheckResponse.status`` (field 1, varint); 0 (UNKNOWN) when absent."""
-    i = 0
-    while i < len(data):
-        key = data[i]
-        i += 1
-        if key == 0x08:
-            value, shift = 0, 0
-            while i < len(data):
-                b = data[i]
-                i += 1
-                value |= (b & 0x7F) << shift
-                shift += 7
-                if not b & 0x80:
-                    return value
-            return 0
-        return 0  # unexpected field: treat as unknown
-    return 0
-
-
-def _health_callable(channel):
-    return channel.unary_unary(
-        HEALTH_CHECK_METHOD, request_serializer=_encode_health_request, response_deserializer=_decode_health_status
-    )
+def _health_check(channel, service: str, timeout: float | None):
+    """``Health/Check`` of ``service`` on ``channel`` (sync: the status; asyncio: an awaitable of the response)."""
+    return health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(service=service), timeout=timeout)
 
 
 def _budget(call_timeout, default: Timeout) -> float | None:
@@ -324,7 +291,7 @@ class GrpcClient(_GrpcBase):
     def ready(self, *, timeout: float = 2.0, service: str = "") -> bool:
         """``grpc.health.v1.Health/Check`` says SERVING (no retries). ``service`` "" = the whole server."""
         try:
-            return _health_callable(self._channel)(service, timeout=timeout) == HEALTH_SERVING
+            return _health_check(self._channel, service, timeout).status == HEALTH_SERVING
         except grpc.RpcError:
             return False
 
@@ -424,7 +391,7 @@ class AsyncGrpcClient(_GrpcBase):
 
     async def ready(self, *, timeout: float = 2.0, service: str = "") -> bool:
         try:
-            return await _health_callable(self._channel)(service, timeout=timeout) == HEALTH_SERVING
+            return (await _health_check(self._channel, service, timeout)).status == HEALTH_SERVING
         except grpc.RpcError:
             return False
 

@@ -1,6 +1,6 @@
 """REST transport (httpx): :class:`RestClient` (sync) and :class:`AsyncRestClient` (asyncio).
 
-Both share the converters below (typed objects <-> the JSON of DESIGN.md §5) and the retry loop of
+Both share the converters below (typed objects <-> the JSON of docs/architecture.md#rest) and the retry loop of
 :mod:`crt6d.client._retry`; only the I/O differs. Pass ``transport=httpx.MockTransport(handler)`` (or
 any httpx transport) to run the client without a server.
 """

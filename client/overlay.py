@@ -1,4 +1,6 @@
 """Pose overlays with OpenCV only (no torch): 3D bounding boxes, axes, keypoints, per-iteration traces.
+The primitives (projection, box corners, colours, lines) are :mod:`crt6d.model.draw`, shared with
+``crt6d show``; this module draws the client's responses with them.
 
 Conventions: images are OpenCV BGR uint8 arrays; camera = OpenCV (x right, y down, z forward) with pixel
 centres at integer coordinates, so a model point ``p`` lands at ``uv = (K (R p + t))[:2] / z`` -- the
@@ -20,7 +22,19 @@ from typing import Iterable, Mapping, Sequence
 import cv2
 import numpy as np
 
-from .types import Camera, EstimateResponse, ObjectInfo, PoseResult, box_corners
+from crt6d.model.draw import (  # noqa: F401  (re-exported: the primitives are part of the overlay API)
+    _SHIFT,
+    BOX_EDGES,
+    _pt,
+    box_corners,
+    color_for,
+    draw_axes,
+    draw_box,
+    draw_keypoints,
+    project,
+)
+
+from .types import Camera, EstimateResponse, ObjectInfo, PoseResult
 
 __all__ = [
     "BOX_EDGES",
@@ -33,85 +47,6 @@ __all__ = [
     "draw_pose",
     "draw_response",
 ]
-
-BOX_EDGES: tuple[tuple[int, int], ...] = tuple(
-    (i, i | bit) for i in range(8) for bit in (4, 2, 1) if not i & bit
-)
-
-_SHIFT = 4
-_SCALE = 1 << _SHIFT
-
-# BGR
-AXIS_COLORS = ((0, 0, 255), (0, 200, 0), (255, 64, 0))
-_PALETTE = (
-    (255, 170, 0), (0, 200, 255), (180, 0, 255), (0, 255, 120), (255, 60, 160), (60, 255, 255),
-    (0, 140, 255), (255, 255, 0), (140, 255, 0), (255, 100, 100),
-)  # fmt: skip
-
-
-def color_for(obj_id: int) -> tuple[int, int, int]:
-    """A stable BGR colour per object id."""
-    return _PALETTE[int(obj_id) % len(_PALETTE)]
-
-
-def project(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Project model points (N, 3) mm with pose (R, t) and intrinsics K -> (uv (N, 2) px, z (N,) mm)."""
-    cam = np.asarray(points, np.float64) @ np.asarray(R, np.float64).T + np.asarray(t, np.float64)  # [N,3]
-    z = cam[:, 2]
-    uvw = cam @ np.asarray(K, np.float64).T  # [N,3]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = uvw[:, :2] / uvw[:, 2:3]
-    return uv, z
-
-
-def _pt(uv: np.ndarray) -> tuple[int, int]:
-    return int(round(float(uv[0]) * _SCALE)), int(round(float(uv[1]) * _SCALE))
-
-
-def _line(img: np.ndarray, a: np.ndarray, b: np.ndarray, color, thickness: int) -> None:
-    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
-        return
-    # keep fixed-point coordinates inside int32 for points far outside the image
-    lim = 1e5
-    if np.any(np.abs(a) > lim) or np.any(np.abs(b) > lim):
-        return
-    cv2.line(img, _pt(a), _pt(b), color, thickness, cv2.LINE_AA, _SHIFT)
-
-
-def draw_box(
-    img: np.ndarray, uv: np.ndarray, color, thickness: int = 2, z: np.ndarray | None = None
-) -> np.ndarray:
-    """Draw the 12 edges of a projected box (``uv`` (8, 2) in :func:`box_corners` order) in place.
-    Edges with a corner behind the camera (``z <= 0``) are skipped."""
-    for i, j in BOX_EDGES:
-        if z is not None and (z[i] <= 0 or z[j] <= 0):
-            continue
-        _line(img, uv[i], uv[j], color, thickness)
-    return img
-
-
-def draw_axes(
-    img: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, length: float, thickness: int = 2,
-    colors: Sequence[tuple[int, int, int]] = AXIS_COLORS,
-) -> np.ndarray:  # fmt: skip
-    """Draw the model x/y/z axes (``length`` mm) from the model origin, in place."""
-    pts = np.vstack([np.zeros(3), np.eye(3) * length])
-    uv, z = project(pts, R, t, K)
-    if z[0] <= 0:
-        return img
-    for k in range(3):
-        if z[k + 1] > 0:
-            _line(img, uv[0], uv[k + 1], colors[k], thickness)
-    return img
-
-
-def draw_keypoints(img: np.ndarray, keypoints: np.ndarray, color, radius: int = 2) -> np.ndarray:
-    """Draw (K, 2) image keypoints as small filled circles, in place."""
-    for p in np.asarray(keypoints, np.float64).reshape(-1, 2):
-        if np.all(np.isfinite(p)) and np.all(np.abs(p) < 1e5):
-            cv2.circle(img, _pt(p), radius * _SCALE, color, -1, cv2.LINE_AA, _SHIFT)
-    return img
-
 
 def _blend(dst: np.ndarray, layer: np.ndarray, mask: np.ndarray, alpha: float) -> None:
     if alpha >= 1.0:

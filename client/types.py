@@ -1,6 +1,6 @@
 """Typed request and response objects shared by the REST and gRPC clients.
 
-Frozen dataclasses; numpy arrays inside them are copied and made read-only. Conventions (DESIGN.md,
+Frozen dataclasses; numpy arrays inside them are copied and made read-only. Conventions (docs/architecture.md#conventions,
 proto/crt6d/v1/pose.proto): millimetres and pixels; OpenCV camera (x right, y down, z forward), pixel
 centres at integer coordinates; ``R`` is the (3, 3) model-to-camera rotation, ``t`` the (3,) translation
 in mm; ``bbox`` is ``(x, y, w, h)`` in full-image pixels; durations are milliseconds.
@@ -17,6 +17,8 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
+
+from crt6d.model.draw import box_corners  # noqa: F401  (the project's one corner order)
 
 __all__ = [
     "Camera",
@@ -50,14 +52,6 @@ def _frozen_array(value: Any, shape: tuple[int, ...], name: str, dtype=np.float6
 
 def _set(obj: Any, name: str, value: Any) -> None:
     object.__setattr__(obj, name, value)
-
-
-
-def box_corners(bbox_min: Sequence[float], bbox_size: Sequence[float]) -> np.ndarray:
-    """(8, 3) model-frame corners of the box ``[bbox_min, bbox_min + bbox_size]`` (mm); corner i has
-    bits (x, y, z) = (i >> 2 & 1, i >> 1 & 1, i & 1) of min/max. The one corner order of the project."""
-    bits = np.array([[(i >> 2) & 1, (i >> 1) & 1, i & 1] for i in range(8)], dtype=np.float64)
-    return np.asarray(bbox_min, dtype=np.float64) + bits * np.asarray(bbox_size, dtype=np.float64)
 
 @dataclass(frozen=True, eq=False)
 class Camera:
@@ -102,7 +96,6 @@ class Camera:
     def cy(self) -> float:
         return float(self.K[1, 2])
 
-
 @dataclass(frozen=True, eq=False)
 class RigidPose:
     """A model-to-camera pose: ``R`` (3, 3), ``t`` (3,) mm."""
@@ -114,7 +107,6 @@ class RigidPose:
         _set(self, "R", _frozen_array(self.R, (3, 3), "R"))
         _set(self, "t", _frozen_array(self.t, (3,), "t"))
 
-
 def _bbox(value: Sequence[float], name: str = "bbox") -> tuple[float, float, float, float]:
     b = tuple(float(v) for v in value)
     if len(b) != 4:
@@ -122,7 +114,6 @@ def _bbox(value: Sequence[float], name: str = "bbox") -> tuple[float, float, flo
     if not (b[2] > 0 and b[3] > 0):
         raise ValueError(f"{name}: w and h must be > 0, got {b}")
     return b  # type: ignore[return-value]
-
 
 @dataclass(frozen=True, eq=False)
 class Detection:
@@ -150,7 +141,6 @@ class Detection:
             initial_pose=RigidPose(init["R"], init["t"]) if init else None,
         )
 
-
 @dataclass(frozen=True)
 class Options:
     """Per-request options. ``iterations``: refinement iterations (0..n_refiners, None = all);
@@ -168,16 +158,13 @@ class Options:
         if self.deadline_ms is not None and self.deadline_ms <= 0:
             raise ValueError(f"Options.deadline_ms must be > 0, got {self.deadline_ms}")
 
-
 def image_from_bgr(image_bgr: np.ndarray) -> np.ndarray:
     """An RGB copy of an OpenCV (BGR) image, for :class:`EstimateRequest`."""
     return np.ascontiguousarray(np.asarray(image_bgr)[..., ::-1])
 
-
 def load_image(path: str | Path) -> bytes:
     """The encoded bytes of an image file (sent as is)."""
     return Path(path).read_bytes()
-
 
 @dataclass(frozen=True, eq=False)
 class EstimateRequest:
@@ -229,7 +216,6 @@ class EstimateRequest:
             frame_id=int(d.get("frame_id", 0) or 0),
         )
 
-
 @dataclass(frozen=True, eq=False)
 class TraceStep:
     """The pose after refinement iteration ``iteration`` (0 = coarse or the given initial pose)."""
@@ -247,7 +233,6 @@ class TraceStep:
             kp.setflags(write=False)
             _set(self, "keypoints", kp)
 
-
 @dataclass(frozen=True, eq=False)
 class PoseResult:
     obj_id: int
@@ -264,7 +249,6 @@ class PoseResult:
         _set(self, "bbox", tuple(float(v) for v in self.bbox))
         _set(self, "trace", tuple(self.trace))
 
-
 @dataclass(frozen=True)
 class Timing:
     """Server-side durations in milliseconds."""
@@ -273,7 +257,6 @@ class Timing:
     queue_ms: float = 0.0
     compute_ms: float = 0.0
     total_ms: float = 0.0
-
 
 @dataclass(frozen=True)
 class ModelInfo:
@@ -287,7 +270,6 @@ class ModelInfo:
     precision: str = ""
     random_weights: bool = False
 
-
 @dataclass(frozen=True, eq=False)
 class EstimateResponse:
     poses: tuple[PoseResult, ...]
@@ -297,7 +279,6 @@ class EstimateResponse:
     frame_id: int = 0
     #: client-measured round trip of the successful attempt, ms (not sent by the server)
     latency_ms: float = 0.0
-
 
 @dataclass(frozen=True, eq=False)
 class ObjectInfo:
@@ -318,7 +299,6 @@ class ObjectInfo:
     def box_corners(self) -> np.ndarray:
         """The 8 corners of the model-frame bounding box, (8, 3) mm (see :func:`box_corners`)."""
         return box_corners(self.bbox_min, self.bbox_size)
-
 
 @dataclass(frozen=True, eq=False)
 class ObjectList:

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from crt6d.model.data.mesh import Mesh, read_ply
-from crt6d.model.eval.metrics import axis_angle_matrix
+from crt6d.model.symmetry import symmetry_transforms
 
 LMO_NAMES = {1: "ape", 5: "can", 6: "cat", 8: "driller", 9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher"}
 
@@ -53,24 +53,6 @@ def farthest_point_sampling(points: np.ndarray, k: int) -> np.ndarray:
         chosen.append(nxt)
         d = np.minimum(d, ((pts - pts[nxt]) ** 2).sum(1))
     return np.asarray(chosen)
-
-
-def symmetry_transforms(info: dict, n_continuous_steps: int = 36) -> np.ndarray:
-    """BOP models_info entry -> [S,4,4] symmetry transforms (identity first; translation in mm)."""
-    discrete = [np.eye(4)]
-    for m in info.get("symmetries_discrete", []) or []:
-        discrete.append(np.asarray(m, dtype=np.float64).reshape(4, 4))
-    continuous = [np.eye(4)]
-    for sym in info.get("symmetries_continuous", []) or []:
-        axis = np.asarray(sym["axis"], dtype=np.float64)
-        offset = np.asarray(sym.get("offset", [0, 0, 0]), dtype=np.float64)
-        for i in range(1, n_continuous_steps):
-            T = np.eye(4)
-            T[:3, :3] = axis_angle_matrix(axis, 2 * math.pi * i / n_continuous_steps)
-            T[:3, 3] = offset - T[:3, :3] @ offset
-            continuous.append(T)
-    out = [c @ d for c in continuous for d in discrete]
-    return np.stack(out).astype(np.float32)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,7 +94,7 @@ class ObjectSet:
             dense = sample_surface(mesh, max(20 * n_keypoints, 5000), rng)
             kps.append(dense[farthest_point_sampling(dense, n_keypoints)])
             pts.append(sample_surface(mesh, n_points, rng))
-            syms.append(symmetry_transforms(info, n_continuous_steps))
+            syms.append(symmetry_transforms(info, n_continuous_steps).astype(np.float32))
             v = mesh.vertices
             vmin, vmax = v.min(0), v.max(0)
             lo.append([info.get("min_x", vmin[0]), info.get("min_y", vmin[1]), info.get("min_z", vmin[2])])

@@ -1,6 +1,6 @@
 """Domain errors of the pose service and the ONE table mapping them to HTTP and gRPC status.
 
-Hierarchy (every concrete class has its own row in :data:`ERROR_TABLE`; ``tests/test_service_errors.py``
+Hierarchy (every concrete class has its own row in :data:`ERROR_TABLE`; ``tests/test_service_units.py``
 checks that none is missing)::
 
     ServiceError

@@ -259,14 +259,3 @@ def test_targets_and_connect():
     c = connect("grpc://localhost:1")
     assert isinstance(c, GrpcClient)
     c.close()
-
-
-def test_health_codec_matches_grpc_health_messages():
-    health_pb2 = pytest.importorskip("grpc_health.v1.health_pb2")
-    from crt6d.client._grpc import _decode_health_status, _encode_health_request
-
-    for name in ("", "crt6d.v1.PoseEstimator", "x" * 300):
-        assert _encode_health_request(name) == health_pb2.HealthCheckRequest(service=name).SerializeToString()
-    for status in (0, 1, 2, 3):
-        data = health_pb2.HealthCheckResponse(status=status).SerializeToString()
-        assert _decode_health_status(data) == status

@@ -51,7 +51,7 @@ def test_adi_zero_under_declared_symmetry_while_add_is_not(cylinder_pts):
     R_sym = R0 @ rot([0, 0, 1], 37.0)  # rotate about the symmetry axis (model frame)
     assert metrics.add(R_sym, T0, R0, T0, cylinder_pts) > 5.0
     assert metrics.adi(R_sym, T0, R0, T0, cylinder_pts) < 0.5  # 1 deg sampling of the points
-    sym = metrics.symmetry_transformations({"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]})
+    sym = metrics.symmetry_transforms({"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]})
     assert metrics.mssd(R_sym, T0, R0, T0, cylinder_pts, sym) < 0.6  # 0.02 rad steps at r = 30 mm
     # without declaring the symmetry MSSD sees the rotation
     assert metrics.mssd(R_sym, T0, R0, T0, cylinder_pts, None) > 5.0
@@ -62,7 +62,7 @@ def test_adi_zero_under_declared_symmetry_while_add_is_not(cylinder_pts):
 def test_discrete_symmetry_gives_exact_zero_mssd_and_adi(box_pts):
     flip = np.diag([-1.0, -1.0, 1.0, 1.0])  # 180 deg about z: a symmetry of the box
     R_est = R0 @ flip[:3, :3]
-    syms = metrics.symmetry_transformations({"symmetries_discrete": [flip.ravel().tolist()]})
+    syms = metrics.symmetry_transforms({"symmetries_discrete": [flip.ravel().tolist()]})
     assert syms.shape == (2, 4, 4) and np.allclose(syms[0], np.eye(4))
     assert metrics.mssd(R_est, T0, R0, T0, box_pts, syms) == pytest.approx(0.0, abs=1e-9)
     assert metrics.mspd(R_est, T0, R0, T0, K0, box_pts, syms) == pytest.approx(0.0, abs=1e-9)
@@ -121,12 +121,12 @@ def test_auc_posecnn_reference_value():
 def test_continuous_symmetry_discretisation():
     info = {"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}],
             "symmetries_discrete": [np.diag([1.0, -1, -1, 1]).ravel().tolist()]}
-    s = metrics.symmetry_transformations(info, max_sym_disc_step=0.01)
+    s = metrics.symmetry_transforms(info, max_sym_disc_step=0.01)
     assert s.shape == (2 * 315, 4, 4)
     assert np.allclose(s[0], np.eye(4))
     assert np.allclose(np.einsum("sij,skj->sik", s[:, :3, :3], s[:, :3, :3]), np.eye(3), atol=1e-9)
     # offset: rotation about an axis through the offset point keeps that point fixed
-    s2 = metrics.symmetry_transformations({"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [5, 0, 0]}]})
+    s2 = metrics.symmetry_transforms({"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [5, 0, 0]}]})
     assert np.allclose(s2[:, :3, :3] @ [5.0, 0, 0] + s2[:, :3, 3], [5.0, 0, 0])
     assert metrics.as_symmetry_array([{"R": np.eye(3), "t": [0, 0, 1]}])[0, 2, 3] == 1.0
 

@@ -45,7 +45,7 @@ def test_every_error_class_is_mapped():
         (E.NotReady, 503, "UNAVAILABLE"),
     ],
 )
-def test_design_table(cls, http, code):  # DESIGN.md section 5
+def test_design_table(cls, http, code):  # docs/architecture.md#errors
     m = E.mapping_for(cls("x"))
     assert (m.http_status, m.code_name) == (http, code)
 

@@ -1,6 +1,6 @@
 """Headless OpenGL renderer (moderngl on EGL / Mesa llvmpipe) for RGB + instance id + metric depth.
 
-Conventions (the project's, see DESIGN.md §3): OpenCV camera (x right, y down, z forward), poses are
+Conventions (the project's, see docs/architecture.md#conventions): OpenCV camera (x right, y down, z forward), poses are
 4x4 model->camera in mm, intrinsics K are full 3x3, pixel centres at integer coordinates. The
 projection maps image pixel (u, v) to GL window pixel (u, v): window x = u + 0.5 and window y =
 v + 0.5, so GL row 0 is image row 0 and read-backs need no flip (triangle winding is mirrored, so

@@ -6,7 +6,7 @@
 (``min_*``/``size_*``); keypoints need the PLYs (``crt6d.model.objects.ObjectSet.from_bop_models``,
 FPS on the surface). The models folder defaults to the first of ``DATA/models``, ``DATA/../models``,
 ``DATA/../models_eval`` that has a ``models_info.json``. Without one only the axes are drawn.
-Drawing uses the client's OpenCV overlay helpers (same projection convention as everywhere: OpenCV
+Drawing uses :mod:`crt6d.model.draw` (the primitives the client's overlays use too) (same projection convention as everywhere: OpenCV
 camera, pixel centres at integers). No torch is needed.
 """
 
@@ -20,7 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from crt6d.client.overlay import box_corners, color_for, draw_axes, draw_box, draw_keypoints, project
+from crt6d.model.draw import box_corners, color_for, draw_axes, draw_box, draw_keypoints, project
 from crt6d.model.data.bop import BopDataset, BopImage, ModelInfo, find_models_dir, read_models_info
 
 

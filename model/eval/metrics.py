@@ -21,6 +21,8 @@ from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
+from crt6d.model.symmetry import axis_angle_matrix, symmetry_transforms  # noqa: F401  (used by callers)
+
 try:  # scipy is a soft dependency: the nearest-neighbour search falls back to chunked numpy.
     from scipy.spatial import cKDTree as _KDTree
 except ImportError:  # pragma: no cover - exercised only without scipy
@@ -41,7 +43,6 @@ __all__ = [
     "depth_to_distance",
     "visibility_mask",
     "auc_posecnn",
-    "symmetry_transformations",
     "as_symmetry_array",
 ]
 
@@ -138,46 +139,6 @@ def as_symmetry_array(syms) -> np.ndarray:
         out[i, :3, :3] = np.asarray(s["R"], np.float64).reshape(3, 3)
         out[i, :3, 3] = np.asarray(s["t"], np.float64).reshape(3)
     return out
-
-
-def axis_angle_matrix(axis, angle: float) -> np.ndarray:
-    """Rotation by ``angle`` (rad) about ``axis`` (any length, 3 values): Rodrigues' formula -> [3,3] float64."""
-    axis = np.asarray(axis, np.float64).reshape(3)
-    axis = axis / np.linalg.norm(axis)
-    x, y, z = axis
-    kx = np.array([[0, -z, y], [z, 0, -x], [-y, x, 0]])
-    return np.eye(3) + np.sin(angle) * kx + (1.0 - np.cos(angle)) * (kx @ kx)
-
-
-def symmetry_transformations(model_info: Mapping, max_sym_disc_step: float = 0.01) -> np.ndarray:
-    """Symmetry transforms [S,4,4] (model frame, t in mm, identity first) from a BOP ``models_info``
-    entry, following the BOP'19 discretisation [Hodan20; bop_toolkit misc.get_symmetry_transformations]:
-
-    - discrete: identity + every ``symmetries_discrete`` 4x4 (row-major list, t in mm);
-    - continuous ``{axis, offset}``: rotations by ``i * 2pi/n`` about the axis through ``offset``
-      (``t = offset - R offset``), ``n = ceil(pi / max_sym_disc_step)``. ``max_sym_disc_step`` is the
-      largest displacement of a surface point between two neighbouring steps *relative to the object
-      diameter* (a point at radius d/2 moves (d/2) * 2pi/n <= step * d), so BOP's 0.01 gives n = 315
-      steps of ~0.02 rad. Step 0 (the identity) is kept, as the current toolkit does (some older
-      toolkit versions started at step 1; that only matters for objects with continuous symmetries).
-    - combined: every continuous step composed after every discrete symmetry.
-    """
-    disc = [np.eye(4)]
-    for sym in model_info.get("symmetries_discrete", []) or []:
-        disc.append(np.asarray(sym, dtype=np.float64).reshape(4, 4))
-    conts = model_info.get("symmetries_continuous", []) or []
-    if not conts:
-        return np.stack(disc)
-    steps = [np.eye(4)]
-    for sym in conts:
-        n = int(np.ceil(np.pi / max_sym_disc_step))
-        offset = np.asarray(sym.get("offset", [0.0, 0.0, 0.0]), np.float64).reshape(3)
-        for i in range(1, n):
-            T = np.eye(4)
-            T[:3, :3] = axis_angle_matrix(sym["axis"], i * 2.0 * np.pi / n)
-            T[:3, 3] = offset - T[:3, :3] @ offset
-            steps.append(T)
-    return np.stack([c @ d for d in disc for c in steps])
 
 
 def _sym_gt_points(pts: np.ndarray, R_gt, t_gt, syms: np.ndarray) -> np.ndarray:

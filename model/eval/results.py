@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import os
 import re
-from collections import defaultdict
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -167,18 +166,3 @@ def read_results(path: str | os.PathLike, validate_name: bool = False, check_tim
                 first_line.setdefault(k, (lineno, e.time))
             out.append(e)
     return out
-
-
-def times_per_image(estimates: Iterable[Estimate]) -> dict[tuple[int, int], float]:
-    """``{(scene_id, im_id): seconds}`` (the first row's time of each image)."""
-    out: dict[tuple[int, int], float] = {}
-    for e in estimates:
-        out.setdefault((e.scene_id, e.im_id), e.time)
-    return out
-
-
-def group_by_image(estimates: Iterable[Estimate]) -> dict[tuple[int, int], list[Estimate]]:
-    out: dict[tuple[int, int], list[Estimate]] = defaultdict(list)
-    for e in estimates:
-        out[(e.scene_id, e.im_id)].append(e)
-    return dict(out)

@@ -5,7 +5,7 @@
         [--out crt6d_lmo-realdev.csv] [--csv-per-iteration] [--models DIR] [--max-images N] [--no-vsd] \\
         [--json] [--summary FILE] [--no-progress] [--threads T]
 
-What is measured (DESIGN.md §4; definitions in :mod:`metrics` and :mod:`bop_ar`), for iteration 0
+What is measured (docs/architecture.md#evaluation; definitions in :mod:`metrics` and :mod:`bop_ar`), for iteration 0
 (the coarse pose) up to N (the last refiner), per object and overall:
 
 - ADD(-S) accuracy at 0.02 / 0.05 / 0.1 x diameter (ADD-S for symmetric objects), the AUC of ADD(-S)
@@ -42,48 +42,21 @@ import sys
 import time
 from collections import defaultdict
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from crt6d.model.symmetry import symmetry_transforms
+
 from . import bop_ar, metrics, results
 from .bop_ar import GtPose, Target
+from .types import CropRequest, ObjectData, Predictions  # noqa: F401  (run.CropRequest etc. stay importable)
 
 from .scoring import IndexedEstimate, add_type_metrics, bop_metrics, bop_pair_errors, pair_estimates
 
 
 # ----------------------------------------------------------------------------------------- inputs
-@dataclass(frozen=True)
-class CropRequest:
-    """One crop to estimate: ``bbox`` (x, y, w, h) in full-image pixels; ``gt_id`` when the box came
-    from that GT instance (then the estimate is paired with it for the ADD-type metrics)."""
-
-    scene_id: int
-    im_id: int
-    obj_id: int
-    bbox: tuple[float, float, float, float]
-    score: float = 1.0
-    gt_id: int | None = None
-    init_R: np.ndarray | None = None  # refine-only start (eval --init-gt-noise): [3,3], t [3] mm
-    init_t: np.ndarray | None = None
-
-
-@dataclass
-class ObjectData:
-    """Per-object evaluation data (mm): model points [M,3], diameter, BOP-discretised symmetries."""
-
-    obj_id: int
-    name: str
-    diameter: float
-    points: np.ndarray
-    symmetries: np.ndarray  # [S,4,4]
-
-    @property
-    def symmetric(self) -> bool:
-        return len(self.symmetries) > 1
-
-
 @dataclass(frozen=True)
 class EvalConfig:
     checkpoint: Path
@@ -171,7 +144,7 @@ def objects_from_checkpoint(objects) -> dict[int, ObjectData]:
     for i, oid in enumerate(objects.obj_ids):
         info = info_list[i] if i < len(info_list) else {}
         if info:
-            syms = metrics.symmetry_transformations(info, 0.01)
+            syms = symmetry_transforms(info)
         else:
             syms = np.asarray(objects.symmetries[i], np.float64).reshape(-1, 4, 4)
         out[int(oid)] = ObjectData(int(oid), objects.names[i], float(objects.diameters[i]),
@@ -227,21 +200,11 @@ def objects_from_bop_models(models_dir: Path, obj_ids: Sequence[int]) -> dict[in
             raise KeyError(f"object {oid} not in {models_dir}/models_info.json")
         mesh = read_ply(Path(models_dir) / f"obj_{oid:06d}.ply")
         out[oid] = ObjectData(oid, f"obj_{oid:06d}", infos[oid].diameter, np.asarray(mesh.vertices, np.float64),
-                              metrics.symmetry_transformations(infos[oid].raw, 0.01))
+                              symmetry_transforms(infos[oid].raw))
     return out
 
 
 # ----------------------------------------------------------------------------------------- model
-@dataclass
-class Predictions:
-    """R [N,T,3,3], t [N,T,3] for the N requests (T = iterations + 1); seconds per image."""
-
-    R: np.ndarray
-    t: np.ndarray
-    image_time: dict[tuple[int, int], float] = field(default_factory=dict)
-    image_size: dict[tuple[int, int], tuple[int, int]] = field(default_factory=dict)  # (width, height)
-
-
 def init_from_noisy_gt(requests: Sequence[CropRequest], gts_by_key: dict, images: dict, s: int,
                        noise: tuple[float, float, float], seed: int) -> list[CropRequest]:
     """Give every GT-box request a refine-only start: its GT pose perturbed as in training

@@ -10,15 +10,14 @@ import math
 import sys
 from collections import defaultdict
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
+from collections.abc import Callable
 
 import numpy as np
 
 from . import bop_ar, metrics
 from .bop_ar import Estimate, GtPose
 
-if TYPE_CHECKING:
-    from .run import CropRequest, DepthRenderer, ObjectData, Predictions
+from .types import CropRequest, ObjectData, Predictions
 
 ADD_FACTORS = (0.02, 0.05, 0.1)
 DEG_CM = ((2, 2), (5, 5))
@@ -129,7 +128,7 @@ class IndexedEstimate(Estimate):
 
 
 def bop_pair_errors(requests: "Sequence[CropRequest]", preds: "Predictions", gts_by_key: dict,
-                    objs: dict[int, "ObjectData"], images: dict, renderer: "DepthRenderer | None",
+                    objs: dict[int, "ObjectData"], images: dict, renderer: "Callable | None",
                     taus=bop_ar.VSD_TAUS, delta=bop_ar.VSD_DELTA, progress: bool = False) -> dict:
     """BOP errors (:func:`bop_pose_errors`, VSD with a renderer) of every request vs every GT of its
     object in its image, for ALL iterations at once (image by image: the depth image is read and each
