@@ -37,7 +37,7 @@ import sys
 import time
 from pathlib import Path
 
-DEFAULT_ITERS = 20000  # --iters of a new run
+from crt6d.model.train.config import DEFAULT_ITERS, TrainConfig  # noqa: F401  (DEFAULT_ITERS: the --iters help)
 
 
 def _amp_dtype(choice: str, device):
@@ -87,286 +87,357 @@ def _find_models(data_dirs: list[str]) -> str:
     raise SystemExit("crt6d train: no models folder with PLYs next to --data; pass --models DIR or --models procedural")
 
 
-def train(args) -> dict:
-    import numpy as np
-    import torch
-    import torch.distributed as dist
-    from torch.utils.data import DataLoader
+class Trainer:
+    """One training run, in parts: :meth:`build` (or resume) the model, optimiser and data,
+    :meth:`step` one batch, :meth:`log` a row, :meth:`save` a checkpoint, :meth:`run` them all."""
 
-    from crt6d.model import geometry as G
-    from crt6d.model.checkpoint import save_checkpoint
-    from crt6d.model.config import ModelConfig, get_preset
-    from crt6d.model.data.bop import BopDataset
-    from crt6d.model.data.dataset import EpochSampler, SampleConfig, TrainSamples, _worker_init
-    from crt6d.model.network import build_model
-    from crt6d.model.backbone import backbone_stage_prefixes
-    from crt6d.model.objects import ObjectSet
-    from crt6d.model.train.loss import PoseLoss, lambda_at
-    from crt6d.model.train.perturb import DEFAULT_NOISE, perturb_poses
-    from crt6d.model.train.ranger import Ranger
+    def __init__(self, args) -> None:
+        import torch
 
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank = int(os.environ.get("RANK", "0"))
-    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-    if args.device == "auto":
-        device = torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
-    else:
-        device = torch.device(args.device if args.device != "cuda" else f"cuda:{local_rank}")
-    if world > 1:
-        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
-        if device.type == "cuda":
-            torch.cuda.set_device(device)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    state_path = out / "state.pt"
-    state = None
-    if args.resume and state_path.exists():
-        state = torch.load(state_path, map_location="cpu", weights_only=True)
-    elif args.resume and rank == 0:
-        print(f"crt6d train: --resume but no {state_path}; starting fresh", file=sys.stderr)
+        from crt6d.model.inference import resolve_device
 
-    if state is not None:
-        config = ModelConfig.from_stored_json(state["config"])
-        obj_meta = json.loads(state["objects_meta"])
-        objects = ObjectSet.from_dict(obj_meta, {k: v.numpy() for k, v in state["objects_arrays"].items()})
-        hp = json.loads(state["hparams"])
-    elif args.init:
-        from crt6d.model.checkpoint import load_checkpoint
+        self.args = args
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.device = resolve_device(args.device, local_rank=int(os.environ.get("LOCAL_RANK", "0")))
+        if self.world > 1:
+            import torch.distributed as dist
 
-        init = load_checkpoint(args.init)
-        config, objects = init.config, init.objects
-        if args.override:  # e.g. '{"head_activation": "layernorm_gelu"}' with --reinit for the changed parts
-            config = config.with_overrides(**json.loads(args.override))
-    else:
-        overrides = json.loads(args.override) if args.override else {}
-        config = get_preset(args.preset, **overrides)
-        objects = build_objects(args.models or _find_models(args.data), config.n_keypoints)
-    if state is None:
-        hp = {"iters": DEFAULT_ITERS if args.iters is None else args.iters, "init": args.init, "batch": args.batch,
-              "lr": args.lr, "seed": args.seed,
-              "lambda_schedule": args.lambda_schedule, "alpha": args.alpha, "data": args.data,
-              "data_weights": args.data_weights, "amp": args.amp, "preset": args.preset,
-              "min_visib": args.min_visib, "augment": not args.no_augment, "optim": args.optim,
-              "aux": args.aux, "refine_from_gt": args.refine_from_gt or 0.0, "reinit": args.reinit,
-              "freeze": args.freeze, "freeze_backbone_stages": args.freeze_backbone_stages, "perturb": list(args.perturb or DEFAULT_NOISE),
-              "perturb_min_scale": args.perturb_min_scale or 1.0, "cascade_trust": args.cascade_trust or 0.0}
-    if state is not None:  # training-only options that may change on resume
-        for key, value in (("refine_from_gt", args.refine_from_gt), ("perturb", args.perturb),
-                           ("perturb_min_scale", args.perturb_min_scale), ("cascade_trust", args.cascade_trust)):
-            if value is not None:
-                hp[key] = list(value) if isinstance(value, (list, tuple)) else value
-    iters, batch, seed = hp["iters"], hp["batch"], hp["seed"]
-    if args.iters is not None and state is not None and args.iters != iters:
-        hp["iters"] = iters = args.iters  # allow extending a run (the schedule stretches)
+            dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
+            if self.device.type == "cuda":
+                torch.cuda.set_device(self.device)
+        if args.threads:
+            torch.set_num_threads(args.threads)
+        self.out = Path(args.out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.state_path = self.out / "state.pt"
+        self.log_path = self.out / "log.csv"
+        state = self._read_state()
+        self._build_config(state)
+        self._build_model()
+        self._build_optimiser()
+        self.step_no = 0
+        if state is not None:
+            self._resume(state)
+        self._build_data()
+        self._open_log(resumed=state is not None)
 
-    torch.manual_seed(seed)
-    model = build_model(config, objects)
-    if state is None and args.init:  # fine-tune: weights only, fresh optimiser
-        fresh = tuple(args.reinit or ())
-        keep = {k: v for k, v in init.model.state_dict().items() if not k.startswith(fresh)}
-        missing, unexpected = model.load_state_dict(keep, strict=False)
-        wanted = [k for k in model.state_dict() if k.startswith(fresh)]
-        if unexpected or sorted(missing) != sorted(wanted):
-            raise SystemExit(f"crt6d train: --init {args.init} does not fit the model: missing "
-                             f"{sorted(set(missing) - set(wanted))[:5]}, unexpected {unexpected[:5]}")
-    frozen = tuple(hp.get("freeze") or ()) + backbone_stage_prefixes(config.backbone, int(hp.get("freeze_backbone_stages") or 0))
-    for name, p in model.named_parameters():
-        if name.startswith(frozen):
-            p.requires_grad_(False)
-    if frozen and not any(p.requires_grad for p in model.parameters()):
-        raise SystemExit(f"crt6d train: --freeze {' '.join(frozen)} leaves nothing to train")
-    model = model.to(device).to(memory_format=torch.channels_last)
-    trust = float(hp.get("cascade_trust", 0.0))
-    loss_fn = PoseLoss(objects, alpha=hp["alpha"], trust=trust).to(device)
-    aux_w = float(hp.get("aux", 0.0))
-    aux_head = aux_loss = None
-    aux_stride = 0
-    train_net = model
-    if aux_w > 0:
-        from crt6d.model.train.aux import STRIDE as aux_stride
-        from crt6d.model.train.aux import AuxHead, AuxLoss, TrainNet
+    # ------------------------------------------------------------------------------------------ build
+    def _read_state(self):
+        import torch
 
-        if config.n_levels < 3:
-            raise SystemExit("crt6d train: --aux needs n_levels >= 3 (it reads the s/8 and s/16 maps)")
-        aux_head = AuxHead(config.d_model).to(device).to(memory_format=torch.channels_last)
-        aux_loss = AuxLoss([len(sy) > 1 for sy in objects.symmetries]).to(device)
-        train_net = TrainNet(model, aux_head)
-    if hp.get("optim", "ranger") == "adamw":
-        opt = torch.optim.AdamW([p for p in train_net.parameters() if p.requires_grad], lr=hp["lr"], weight_decay=0.0)
-    else:
-        opt = Ranger([p for p in train_net.parameters() if p.requires_grad], lr=hp["lr"])
-    anneal_from = int(0.85 * iters)
+        if self.args.resume and self.state_path.exists():
+            return torch.load(self.state_path, map_location="cpu", weights_only=True)
+        if self.args.resume and self.rank == 0:
+            print(f"crt6d train: --resume but no {self.state_path}; starting fresh", file=sys.stderr)
+        return None
 
-    def lr_factor(step: int) -> float:
-        if step < anneal_from:
-            return 1.0
-        return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - anneal_from) / max(1, iters - anneal_from))))
+    def _build_config(self, state) -> None:
+        """Model config, object set and TrainConfig: the run's (resume), the --init checkpoint's, or new."""
+        from crt6d.model.config import ModelConfig, get_preset
+        from crt6d.model.objects import ObjectSet
 
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_factor)
-    step = 0
-    if state is not None:
-        model.load_state_dict(state["model"])
-        if aux_head is not None:
-            aux_head.load_state_dict(state["aux"])
-        opt.load_state_dict(state["optim"])
-        sched.load_state_dict(state["sched"])
-        step = int(state["step"])
+        args = self.args
+        self.init = None
+        if state is not None:
+            self.config = ModelConfig.from_stored_json(state["config"])
+            obj_meta = json.loads(state["objects_meta"])
+            self.objects = ObjectSet.from_dict(obj_meta, {k: v.numpy() for k, v in state["objects_arrays"].items()})
+            self.hp = TrainConfig.from_stored(state["hparams"]).resumed(args)
+            return
+        if args.init:
+            from crt6d.model.checkpoint import load_checkpoint
+
+            self.init = load_checkpoint(args.init)
+            self.config, self.objects = self.init.config, self.init.objects
+            if args.override:  # e.g. '{"head_activation": "layernorm_gelu"}' with --reinit for the changed parts
+                self.config = self.config.with_overrides(**json.loads(args.override))
+        else:
+            overrides = json.loads(args.override) if args.override else {}
+            self.config = get_preset(args.preset, **overrides)
+            self.objects = build_objects(args.models or _find_models(args.data), self.config.n_keypoints)
+        self.hp = TrainConfig.from_args(args)
+
+    def _build_model(self) -> None:
+        import torch
+
+        from crt6d.model.backbone import backbone_stage_prefixes
+        from crt6d.model.network import build_model
+        from crt6d.model.train.loss import PoseLoss
+
+        hp, config, device = self.hp, self.config, self.device
+        torch.manual_seed(hp.seed)
+        model = build_model(config, self.objects)
+        if self.init is not None:  # fine-tune: weights only, fresh optimiser
+            fresh = tuple(self.args.reinit or ())
+            keep = {k: v for k, v in self.init.model.state_dict().items() if not k.startswith(fresh)}
+            missing, unexpected = model.load_state_dict(keep, strict=False)
+            wanted = [k for k in model.state_dict() if k.startswith(fresh)]
+            if unexpected or sorted(missing) != sorted(wanted):
+                raise SystemExit(f"crt6d train: --init {self.args.init} does not fit the model: missing "
+                                 f"{sorted(set(missing) - set(wanted))[:5]}, unexpected {unexpected[:5]}")
+        self.frozen = tuple(hp.freeze or ()) + backbone_stage_prefixes(config.backbone, hp.freeze_backbone_stages)
+        for name, p in model.named_parameters():
+            if name.startswith(self.frozen):
+                p.requires_grad_(False)
+        if self.frozen and not any(p.requires_grad for p in model.parameters()):
+            raise SystemExit(f"crt6d train: --freeze {' '.join(self.frozen)} leaves nothing to train")
+        self.model = model.to(device).to(memory_format=torch.channels_last)
+        self.loss_fn = PoseLoss(self.objects, alpha=hp.alpha, trust=hp.cascade_trust).to(device)
+        self.aux_head = self.aux_loss = None
+        self.aux_stride = 0
+        self.train_net = self.model
+        if hp.aux > 0:
+            from crt6d.model.train.aux import STRIDE
+            from crt6d.model.train.aux import AuxHead, AuxLoss, TrainNet
+
+            if config.n_levels < 3:
+                raise SystemExit("crt6d train: --aux needs n_levels >= 3 (it reads the s/8 and s/16 maps)")
+            self.aux_stride = STRIDE
+            self.aux_head = AuxHead(config.d_model).to(device).to(memory_format=torch.channels_last)
+            self.aux_loss = AuxLoss([len(sy) > 1 for sy in self.objects.symmetries]).to(device)
+            self.train_net = TrainNet(self.model, self.aux_head)
+
+    def _build_optimiser(self) -> None:
+        import torch
+
+        from crt6d.model.train.ranger import Ranger
+
+        hp = self.hp
+        params = [p for p in self.train_net.parameters() if p.requires_grad]
+        if hp.optim == "adamw":
+            self.opt = torch.optim.AdamW(params, lr=hp.lr, weight_decay=0.0)
+        else:
+            self.opt = Ranger(params, lr=hp.lr)
+        iters = hp.iters
+        anneal_from = int(0.85 * iters)
+
+        def lr_factor(step: int) -> float:
+            if step < anneal_from:
+                return 1.0
+            return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - anneal_from) / max(1, iters - anneal_from))))
+
+        self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, lr_factor)
+
+    def _resume(self, state) -> None:
+        import torch
+
+        self.model.load_state_dict(state["model"])
+        if self.aux_head is not None:
+            self.aux_head.load_state_dict(state["aux"])
+        self.opt.load_state_dict(state["optim"])
+        self.sched.load_state_dict(state["sched"])
+        self.step_no = int(state["step"])
         torch.set_rng_state(state["rng"])
-    net = train_net
-    if world > 1:
-        net = torch.nn.parallel.DistributedDataParallel(train_net, device_ids=[device.index] if device.type == "cuda" else None,
-                                                        find_unused_parameters=True)
 
-    datasets = [BopDataset(d) for d in hp["data"]]
-    sample_cfg = SampleConfig(input_size=config.input_size, min_visib_fract=hp["min_visib"],
-                              aux_stride=aux_stride)
-    sample_cfg = dataclasses.replace(sample_cfg, augment=dataclasses.replace(sample_cfg.augment, background_dir=getattr(args, "backgrounds", None)))
-    if not hp.get("augment", True):
-        sample_cfg = dataclasses.replace(sample_cfg, augment=None, zoom=None)
-    samples = TrainSamples(datasets, objects, sample_cfg, seed=seed, cache_mb=args.cache_mb)
-    weights = None
-    if hp.get("data_weights"):
-        d = samples.dataset_index()
-        counts = np.bincount(d, minlength=len(datasets)).astype(np.float64)
-        w = np.asarray(hp["data_weights"], np.float64)
-        weights = w[d] / np.maximum(counts[d], 1.0)
-    base = EpochSampler(len(samples), seed=seed, weights=weights)
-    sampler = StreamSampler(base, start=step * batch * world, rank=rank, world=world)
-    loader = DataLoader(samples, batch_size=batch, sampler=sampler, num_workers=args.workers,
-                        persistent_workers=args.workers > 0, worker_init_fn=_worker_init if args.workers > 0 else None,
-                        prefetch_factor=4 if args.workers > 0 else None, drop_last=True)
-    amp = _amp_dtype(hp["amp"], device)
-    scaler = torch.amp.GradScaler(device.type, enabled=amp is torch.float16)
+    def _build_data(self) -> None:
+        import numpy as np
+        import torch
+        from torch.utils.data import DataLoader
 
-    if rank == 0:
-        (out / "config.json").write_text(json.dumps({"model": config.model_dump(), "train": hp,
-                                                      "objects": objects.obj_ids}, indent=2))
-    log_path = out / "log.csv"
-    n_t = config.n_refiners + 1
-    fields = (["step", "lr", "lambda", "loss", "crops_per_s"] + [f"L{i}" for i in range(n_t)]
-              + [f"re{i}_deg" for i in range(n_t)] + [f"te{i}_mm" for i in range(n_t)]
-              + (["aux_mask", "aux_xyz"] if aux_w > 0 else [])
-              + ([f"trusted{i}" for i in range(2, n_t)] if trust > 0 else []))
-    if rank == 0 and (state is None or not log_path.exists()):
-        with open(log_path, "w", newline="") as f:
-            csv.writer(f).writerow(fields)
-    elif rank == 0:  # resumed with other logged columns (e.g. --cascade-trust turned on): re-head the log
-        with open(log_path, newline="") as f:
+        from crt6d.model.data.bop import BopDataset
+        from crt6d.model.data.dataset import EpochSampler, SampleConfig, TrainSamples, _worker_init
+
+        args, hp, device = self.args, self.hp, self.device
+        self.net = self.train_net
+        if self.world > 1:
+            self.net = torch.nn.parallel.DistributedDataParallel(
+                self.train_net, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True)
+        datasets = [BopDataset(d) for d in hp.data]
+        sample_cfg = SampleConfig(input_size=self.config.input_size, min_visib_fract=hp.min_visib,
+                                  aux_stride=self.aux_stride)
+        sample_cfg = dataclasses.replace(sample_cfg, augment=dataclasses.replace(
+            sample_cfg.augment, background_dir=getattr(args, "backgrounds", None)))
+        if not hp.augment:
+            sample_cfg = dataclasses.replace(sample_cfg, augment=None, zoom=None)
+        samples = TrainSamples(datasets, self.objects, sample_cfg, seed=hp.seed, cache_mb=args.cache_mb)
+        weights = None
+        if hp.data_weights:
+            d = samples.dataset_index()
+            counts = np.bincount(d, minlength=len(datasets)).astype(np.float64)
+            w = np.asarray(hp.data_weights, np.float64)
+            weights = w[d] / np.maximum(counts[d], 1.0)
+        base = EpochSampler(len(samples), seed=hp.seed, weights=weights)
+        sampler = StreamSampler(base, start=self.step_no * hp.batch * self.world, rank=self.rank, world=self.world)
+        self.loader = DataLoader(samples, batch_size=hp.batch, sampler=sampler, num_workers=args.workers,
+                                 persistent_workers=args.workers > 0,
+                                 worker_init_fn=_worker_init if args.workers > 0 else None,
+                                 prefetch_factor=4 if args.workers > 0 else None, drop_last=True)
+        self.amp = _amp_dtype(hp.amp, device)
+        self.scaler = torch.amp.GradScaler(device.type, enabled=self.amp is torch.float16)
+
+    # ------------------------------------------------------------------------------------------ logging
+    def _open_log(self, resumed: bool) -> None:
+        """config.json, and log.csv's header (re-headed when a resume logs other columns)."""
+        n_t = self.config.n_refiners + 1
+        self.n_t = n_t
+        self.fields = (["step", "lr", "lambda", "loss", "crops_per_s"] + [f"L{i}" for i in range(n_t)]
+                       + [f"re{i}_deg" for i in range(n_t)] + [f"te{i}_mm" for i in range(n_t)]
+                       + (["aux_mask", "aux_xyz"] if self.hp.aux > 0 else [])
+                       + ([f"trusted{i}" for i in range(2, n_t)] if self.hp.cascade_trust > 0 else []))
+        if self.rank != 0:
+            return
+        (self.out / "config.json").write_text(json.dumps({"model": self.config.model_dump(),
+                                                           "train": self.hp.model_dump(mode="json"),
+                                                           "objects": self.objects.obj_ids}, indent=2))
+        if not resumed or not self.log_path.exists():
+            with open(self.log_path, "w", newline="") as f:
+                csv.writer(f).writerow(self.fields)
+            return
+        with open(self.log_path, newline="") as f:
             header = next(csv.reader(f), [])
-        if header != fields:
-            with open(log_path, newline="") as f:
+        if header != self.fields:  # e.g. --cascade-trust turned on at resume
+            with open(self.log_path, newline="") as f:
                 old_rows = list(csv.DictReader(f))
-            with open(log_path, "w", newline="") as f:
-                w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore", restval="")
+            with open(self.log_path, "w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=self.fields, extrasaction="ignore", restval="")
                 w.writeheader()
                 w.writerows(old_rows)
 
-    def save(final: bool = False) -> None:
-        if rank != 0:
-            return
-        obj_meta, arrays = objects.to_dict()
-        st = {"model": model.state_dict(), "optim": opt.state_dict(), "sched": sched.state_dict(), "step": step,
-              "rng": torch.get_rng_state(), "config": config.model_dump_json(), "objects_meta": json.dumps(obj_meta),
-              "objects_arrays": {k: torch.from_numpy(v) for k, v in arrays.items()}, "hparams": json.dumps(hp)}
-        if aux_head is not None:
-            st["aux"] = aux_head.state_dict()
-        tmp = state_path.with_suffix(".tmp")
-        torch.save(st, tmp)
-        os.replace(tmp, state_path)
-        save_checkpoint(out / "model.safetensors", model, config, objects,
-                        extra={"step": step, "iters": iters, "data": hp["data"], "preset": hp["preset"]})
+    def log(self, b, outp, parts: dict, lam: float, loss_value: float, crops: int, dt: float) -> dict:
+        """One log row (rotation / translation error per iteration, loss parts); written by rank 0."""
+        import torch
 
-    try:
-        from tqdm import tqdm
-        bar = tqdm(total=iters, initial=step, disable=rank != 0 or args.quiet, dynamic_ncols=True, desc="train")
-    except ImportError:  # pragma: no cover
-        bar = None
-    train_net.train()
-    for name, module in model.named_modules():  # frozen parts keep their BatchNorm statistics
-        if (name + ".").startswith(frozen):
-            module.eval()
-    p_gt = float(hp.get("refine_from_gt", 0.0))
-    noise = tuple(hp.get("perturb") or DEFAULT_NOISE)  # runs older than --perturb used the defaults
-    min_scale = float(hp.get("perturb_min_scale", 1.0))
-    it = iter(loader)
-    t_log, n_log = time.perf_counter(), 0
-    last = {}
-    t_start = time.monotonic()
-    stop_at = min(iters, args.stop_after) if args.stop_after else iters
-    while step < stop_at:
-        b = next(it)
+        from crt6d.model import geometry as G
+
+        n_t = self.n_t
+        with torch.no_grad():
+            R_gt, t_gt = b["R"].to(self.device), b["t"].to(self.device)
+            re = G.rotation_angle_deg(outp.R.detach().float(), R_gt[:, None].float()).mean(0)
+            te = (outp.t.detach().float() - t_gt[:, None].float()).norm(dim=-1).mean(0)
+        row = {"step": self.step_no, "lr": self.sched.get_last_lr()[0], "lambda": lam, "loss": loss_value,
+               "crops_per_s": crops * self.world / max(dt, 1e-9)}
+        row.update({f"L{i}": float(parts["L"][i]) for i in range(n_t)})
+        row.update({f"re{i}_deg": float(re[i]) for i in range(n_t)})
+        row.update({f"te{i}_mm": float(te[i]) for i in range(n_t)})
+        if self.aux_head is not None:
+            row.update({k: float(parts[k]) for k in ("aux_mask", "aux_xyz")})
+        if self.hp.cascade_trust > 0:
+            row.update({f"trusted{i}": float(parts["trusted"][i]) for i in range(2, n_t)})
+        if self.rank == 0:
+            with open(self.log_path, "a", newline="") as f:
+                csv.writer(f).writerow([row[k] for k in self.fields])
+            if self.bar is not None:
+                self.bar.set_postfix_str(f"loss {row['loss']:.3f} | re " + "/".join(f"{float(x):.0f}" for x in re)
+                                         + "° | te " + "/".join(f"{float(x):.0f}" for x in te)
+                                         + f" mm | {row['crops_per_s']:.0f} crops/s")
+        return row
+
+    # ------------------------------------------------------------------------------------------- step
+    def step(self, b):
+        """One optimiser step on batch ``b``; returns (outputs, loss parts, lambda, loss value)."""
+        import torch
+
+        from crt6d.model.train.loss import lambda_at
+        from crt6d.model.train.perturb import perturb_poses
+
+        hp, device, config = self.hp, self.device, self.config
         imgs = b["image"].to(device, non_blocking=True).contiguous(memory_format=torch.channels_last)
         idx, box, K = b["obj_idx"].to(device), b["box"].to(device), b["K"].to(device)
         R_gt, t_gt, g_gt = b["R"].to(device), b["t"].to(device), b["gamma"].to(device)
-        lam = lambda_at(step, iters, config.n_refiners, hp["lambda_schedule"])
+        lam = lambda_at(self.step_no, hp.iters, config.n_refiners, hp.lambda_schedule)
         restart = None
-        if p_gt > 0 and config.n_refiners > 0:
-            gen = torch.Generator().manual_seed(seed * 1_000_003 + step * world + rank)
-            mask = torch.rand(imgs.shape[0], generator=gen) < p_gt
+        if hp.refine_from_gt > 0 and config.n_refiners > 0:
+            gen = torch.Generator().manual_seed(hp.seed * 1_000_003 + self.step_no * self.world + self.rank)
+            mask = torch.rand(imgs.shape[0], generator=gen) < hp.refine_from_gt
             Rp, tp = perturb_poses(R_gt.float(), t_gt.float(), box.float(), K.float(), config.input_size, gen,
-                                   *noise, min_scale=min_scale)
+                                   *hp.perturb, min_scale=hp.perturb_min_scale)
             restart = (Rp, tp, mask.to(device))
-        with torch.autocast(device.type, dtype=amp or torch.float32, enabled=amp is not None):
-            outp = net(imgs, idx, box, K, restart=restart) if restart is not None else net(imgs, idx, box, K)
-        if aux_head is not None:
+        with torch.autocast(device.type, dtype=self.amp or torch.float32, enabled=self.amp is not None):
+            outp = self.net(imgs, idx, box, K, restart=restart) if restart is not None else self.net(imgs, idx, box, K)
+        if self.aux_head is not None:
             outp, aux_pred = outp
-        loss, parts = loss_fn(outp, R_gt, g_gt, idx, lam)
-        if aux_head is not None:
-            la, aux_parts = aux_loss(aux_pred, b["aux_mask"].to(device), b["xyz"].to(device),
-                                     b["xyz_weight"].to(device), idx, b["aux_mask_weight"].to(device))
-            loss = loss + aux_w * la
+        loss, parts = self.loss_fn(outp, R_gt, g_gt, idx, lam)
+        if self.aux_head is not None:
+            la, aux_parts = self.aux_loss(aux_pred, b["aux_mask"].to(device), b["xyz"].to(device),
+                                          b["xyz_weight"].to(device), idx, b["aux_mask_weight"].to(device))
+            loss = loss + hp.aux * la
             parts.update(aux_parts)
-        opt.zero_grad(set_to_none=True)
-        scaler.scale(loss).backward()
-        if args.clip > 0:
-            scaler.unscale_(opt)
-            torch.nn.utils.clip_grad_norm_(train_net.parameters(), args.clip)
-        scaler.step(opt)
-        scaler.update()
-        sched.step()
-        step += 1
-        n_log += imgs.shape[0]
+        self.opt.zero_grad(set_to_none=True)
+        self.scaler.scale(loss).backward()
+        if self.args.clip > 0:
+            self.scaler.unscale_(self.opt)
+            torch.nn.utils.clip_grad_norm_(self.train_net.parameters(), self.args.clip)
+        self.scaler.step(self.opt)
+        self.scaler.update()
+        self.sched.step()
+        self.step_no += 1
         loss_value = loss.item()
         if not math.isfinite(loss_value):
-            raise FloatingPointError(f"loss became {loss_value} at step {step}")
-        if step % args.log_every == 0 or step == iters:
-            with torch.no_grad():
-                re = G.rotation_angle_deg(outp.R.detach().float(), R_gt[:, None].float()).mean(0)
-                te = (outp.t.detach().float() - t_gt[:, None].float()).norm(dim=-1).mean(0)
-            dt = time.perf_counter() - t_log
-            row = {"step": step, "lr": sched.get_last_lr()[0], "lambda": lam, "loss": loss_value,
-                   "crops_per_s": n_log * world / max(dt, 1e-9)}
-            row.update({f"L{i}": float(parts["L"][i]) for i in range(n_t)})
-            row.update({f"re{i}_deg": float(re[i]) for i in range(n_t)})
-            row.update({f"te{i}_mm": float(te[i]) for i in range(n_t)})
-            if aux_head is not None:
-                row.update({k: float(parts[k]) for k in ("aux_mask", "aux_xyz")})
-            if trust > 0:
-                row.update({f"trusted{i}": float(parts["trusted"][i]) for i in range(2, n_t)})
-            last = row
-            t_log, n_log = time.perf_counter(), 0
-            if rank == 0:
-                with open(log_path, "a", newline="") as f:
-                    csv.writer(f).writerow([row[k] for k in fields])
-                if bar is not None:
-                    bar.set_postfix_str(f"loss {row['loss']:.3f} | re " + "/".join(f"{float(x):.0f}" for x in re)
-                                        + "° | te " + "/".join(f"{float(x):.0f}" for x in te) + f" mm | {row['crops_per_s']:.0f} crops/s")
-        if bar is not None:
-            bar.update(1)
-        out_of_time = args.time_limit and (time.monotonic() - t_start) > 60 * args.time_limit
-        if step % args.ckpt_every == 0 or step == stop_at or out_of_time:
-            save()
-        if out_of_time:
-            if rank == 0:
-                print(f"crt6d train: time limit reached at step {step}; continue with --resume", file=sys.stderr)
-            break
-    if bar is not None:
-        bar.close()
-    if world > 1:
-        dist.destroy_process_group()
-    return last
+            raise FloatingPointError(f"loss became {loss_value} at step {self.step_no}")
+        return outp, parts, lam, loss_value
+
+    # ------------------------------------------------------------------------------------- checkpoint
+    def save(self) -> None:
+        """state.pt (everything a resume needs; written atomically) and the servable model.safetensors."""
+        if self.rank != 0:
+            return
+        import torch
+
+        from crt6d.model.checkpoint import save_checkpoint
+
+        obj_meta, arrays = self.objects.to_dict()
+        st = {"model": self.model.state_dict(), "optim": self.opt.state_dict(), "sched": self.sched.state_dict(),
+              "step": self.step_no, "rng": torch.get_rng_state(), "config": self.config.model_dump_json(),
+              "objects_meta": json.dumps(obj_meta),
+              "objects_arrays": {k: torch.from_numpy(v) for k, v in arrays.items()}, "hparams": self.hp.stored()}
+        if self.aux_head is not None:
+            st["aux"] = self.aux_head.state_dict()
+        tmp = self.state_path.with_suffix(".tmp")
+        torch.save(st, tmp)
+        os.replace(tmp, self.state_path)
+        save_checkpoint(self.out / "model.safetensors", self.model, self.config, self.objects,
+                        extra={"step": self.step_no, "iters": self.hp.iters, "data": self.hp.data,
+                               "preset": self.hp.preset})
+
+    # -------------------------------------------------------------------------------------------- run
+    def run(self) -> dict:
+        args, hp = self.args, self.hp
+        iters = hp.iters
+        try:
+            from tqdm import tqdm
+            self.bar = tqdm(total=iters, initial=self.step_no, disable=self.rank != 0 or args.quiet,
+                            dynamic_ncols=True, desc="train")
+        except ImportError:  # pragma: no cover
+            self.bar = None
+        self.train_net.train()
+        for name, module in self.model.named_modules():  # frozen parts keep their BatchNorm statistics
+            if (name + ".").startswith(self.frozen):
+                module.eval()
+        it = iter(self.loader)
+        t_log, n_log = time.perf_counter(), 0
+        last = {}
+        t_start = time.monotonic()
+        stop_at = min(iters, args.stop_after) if args.stop_after else iters
+        while self.step_no < stop_at:
+            b = next(it)
+            outp, parts, lam, loss_value = self.step(b)
+            n_log += b["image"].shape[0]
+            if self.step_no % args.log_every == 0 or self.step_no == iters:
+                last = self.log(b, outp, parts, lam, loss_value, n_log, time.perf_counter() - t_log)
+                t_log, n_log = time.perf_counter(), 0
+            if self.bar is not None:
+                self.bar.update(1)
+            out_of_time = args.time_limit and (time.monotonic() - t_start) > 60 * args.time_limit
+            if self.step_no % args.ckpt_every == 0 or self.step_no == stop_at or out_of_time:
+                self.save()
+            if out_of_time:
+                if self.rank == 0:
+                    print(f"crt6d train: time limit reached at step {self.step_no}; continue with --resume",
+                          file=sys.stderr)
+                break
+        if self.bar is not None:
+            self.bar.close()
+        if self.world > 1:
+            import torch.distributed as dist
+
+            dist.destroy_process_group()
+        return last
+
+
+def train(args) -> dict:
+    """Build (or resume) the run in ``args.out`` and train it; returns the last log row."""
+    return Trainer(args).run()
 
 
 def main(argv: list[str] | None = None) -> int:
