@@ -20,6 +20,15 @@
 # Release builds: --build-arg REQUIRE_BUNDLED_MODEL=1 fails the build when model/assets/default.safetensors
 # is missing (without it the server falls back to a random-weight model and says so loudly).
 #
+# Offline build (no network inside the build): a wheelhouse folder in the build context replaces the
+# package index, and a base image that already has python3 + venv, libglib2.0-0 and CA certificates skips
+# apt-get. Fill the wheelhouse on a host with registry access, for the base image's Python (3.11 here):
+#   pip download -d wheels/ --only-binary=:all: --python-version 3.11 --platform manylinux_2_28_x86_64 \
+#     --platform manylinux2014_x86_64 pip setuptools wheel "torch>=2.2" ...   (scripts/docker_smoke.sh does it)
+#   docker build -t crt6d:offline --network none --build-arg WHEELHOUSE=wheels/ \
+#     --build-arg BASE_IMAGE=localhost/debian-base:bookworm .
+# scripts/docker_smoke.sh builds it that way with podman (debootstrapped Debian base), runs it and checks it.
+#
 # scripts/validate_deploy.sh --venv runs this file's pip install lines in a clean virtualenv (no Docker needed).
 
 ARG BASE_IMAGE=nvidia/cuda:13.0.0-runtime-ubuntu24.04
@@ -34,16 +43,23 @@ ENV DEBIAN_FRONTEND=noninteractive \
     VIRTUAL_ENV=/opt/venv \
     PATH=/opt/venv/bin:$PATH
 # Python: the CUDA images have none (Ubuntu 24.04 -> python3.12), python:*-slim has one.
-# libglib2.0-0 is needed by OpenCV's headless wheel.
+# libglib2.0-0 is needed by OpenCV's headless wheel. apt-get runs only for what the base image lacks
+# (an offline build's base has it all: no network needed).
 RUN set -eux; \
-    apt-get update; \
+    need=""; \
     if ! command -v python3 >/dev/null; then \
-        apt-get install -y --no-install-recommends python3 python3-venv; \
-    else \
-        python3 -m venv --help >/dev/null; \
+        need="python3 python3-venv"; \
+    elif ! python3 -m venv /tmp/venv-probe >/dev/null 2>&1; then \
+        need="python3-venv"; \
     fi; \
-    apt-get install -y --no-install-recommends libglib2.0-0 ca-certificates; \
-    rm -rf /var/lib/apt/lists/*; \
+    rm -rf /tmp/venv-probe; \
+    ldconfig -p | grep -q 'libglib-2\.0\.so\.0' || need="$need libglib2.0-0"; \
+    [ -s /etc/ssl/certs/ca-certificates.crt ] || need="$need ca-certificates"; \
+    if [ -n "$need" ]; then \
+        apt-get update; \
+        apt-get install -y --no-install-recommends $need; \
+        rm -rf /var/lib/apt/lists/*; \
+    fi; \
     groupadd --system --gid 10001 crt6d; \
     useradd --system --uid 10001 --gid crt6d --home-dir /home/crt6d --create-home --shell /usr/sbin/nologin crt6d
 
@@ -52,6 +68,17 @@ FROM base AS build
 # empty = torch from PyPI (CUDA wheels); https://download.pytorch.org/whl/cpu for the CPU variant
 ARG TORCH_INDEX_URL=
 ARG REQUIRE_BUNDLED_MODEL=0
+# offline mode: a folder of the build context holding every wheel (empty = online, from the index);
+# with it pip uses no index at all (TORCH_INDEX_URL is then ignored: the wheelhouse has the torch to use)
+ARG WHEELHOUSE=
+# online mode copies a placeholder (COPY needs a source); the build stage only, the runtime stage gets /opt/venv
+COPY ${WHEELHOUSE:-pyproject.toml} /tmp/wheelhouse/
+RUN set -eu; \
+    if [ -n "$WHEELHOUSE" ]; then \
+        ls /tmp/wheelhouse/*.whl >/dev/null || { echo "WHEELHOUSE=$WHEELHOUSE has no wheels" >&2; exit 1; }; \
+        printf '[global]\nno-index = true\nfind-links = /tmp/wheelhouse\n' > /etc/pip.conf; \
+        echo "offline build: pip uses $WHEELHOUSE only"; \
+    fi
 RUN python3 -m venv /opt/venv && pip install --upgrade pip setuptools wheel
 # torch first, from the chosen index, so the project's install below finds it satisfied
 RUN if [ -n "$TORCH_INDEX_URL" ]; then \

@@ -331,8 +331,44 @@ def test_dockerfile_structure():
         if op == "COPY" and not rest.startswith("--from"):
             *srcs, _ = rest.split()
             for s in srcs:
+                s = re.sub(r"\$\{[A-Z_]+:-([^}]*)\}", r"\1", s)  # ${WHEELHOUSE:-placeholder}: the default
                 assert (REPO / s).exists() or s == "README.md", f"COPY {s}: missing"
                 assert s.rstrip("/") not in ignored, f"COPY {s} is excluded by .dockerignore"
+
+
+def test_dockerfile_offline_mode():
+    """``--build-arg WHEELHOUSE=dir/``: pip uses that folder only, apt-get runs only for what the base lacks;
+    the default (no WHEELHOUSE) stays online."""
+    ins = _dockerfile()
+    froms = [i for i, (op, _) in enumerate(ins) if op == "FROM"]
+    build = next(i for i in froms if ins[i][1].endswith(" AS build"))
+    stage = ins[build : min([i for i in froms if i > build] or [len(ins)])]
+    assert ("ARG", "WHEELHOUSE=") in stage, "WHEELHOUSE must default to empty (online)"
+    (copy,) = [rest for op, rest in stage if op == "COPY" and "WHEELHOUSE" in rest]
+    src, dst = copy.split()
+    assert re.fullmatch(r"\$\{WHEELHOUSE:-[^}]+\}", src) and dst.startswith("/tmp/")
+    runs = [rest for op, rest in stage if op == "RUN"]
+    pip_runs = [i for i, r in enumerate(runs) if "pip install" in r]
+    conf = next(i for i, r in enumerate(runs) if "no-index = true" in r)
+    assert conf < min(pip_runs), "the offline pip config must come before the first pip install"
+    assert 'if [ -n "$WHEELHOUSE" ]' in runs[conf] and dst.rstrip("/") in runs[conf]
+    # the runtime stage does not see the wheelhouse: it copies /opt/venv only
+    last = max(froms)
+    assert not any("wheelhouse" in rest for _, rest in ins[last:])
+    # apt-get only when something is missing (an offline build has no network)
+    (base_run,) = [rest for op, rest in ins[froms[0] :] if op == "RUN" and "apt-get" in rest][:1]
+    assert base_run.index('if [ -n "$need" ]') < base_run.index("apt-get update")
+    assert "wheels/" not in (REPO / ".dockerignore").read_text().split()
+
+
+def test_docker_smoke_script():
+    script = (REPO / "scripts" / "docker_smoke.sh").read_text()
+    assert subprocess.run(["bash", "-n", str(REPO / "scripts" / "docker_smoke.sh")]).returncode == 0
+    for needle in ("--network none", "--build-arg WHEELHOUSE=wheels/", "--format docker",  # HEALTHCHECK kept
+                   "podman healthcheck run", "podman stop", "trap cleanup EXIT", "/readyz", "/metrics"):
+        assert needle in script, needle
+    readme = (DEPLOY / "README.md").read_text()
+    assert "scripts/docker_smoke.sh" in readme and "WHEELHOUSE" in readme
 
 
 def test_validate_script_replays_the_dockerfile_install_lines():
