@@ -1,14 +1,27 @@
-"""Crop-level dynamic batcher: crops of many requests -> one model call, in ONE dedicated worker thread.
+"""Crop-level dynamic batcher: crops of many requests -> one model call.
 
-The event loop calls :meth:`Batcher.submit` with a request's crops (all or none: when they do not fit in
-the bounded queue it raises :class:`QueueFull` at once). The worker thread, which alone touches the model,
+Admission comes before work. A request first *reserves* its crops' share of the bounded queue
+(:meth:`Batcher.reserve`, one slot per detection, all or none: :class:`QueueFull` at once when they do
+not fit), then decodes its image, then :meth:`Batcher.submit` hands the crops over to the reserved
+slots. A slot is given back the moment nobody needs it: when the reservation is released unused (the
+request failed or was cancelled while decoding), when the crop's future is done before the crop reached
+the model (cancelled, disconnected, or past its deadline: the core gives up on a request at its
+deadline, which cancels its crops), or when the crop leaves the queue for the model. Abandoned crops therefore never
+count against the bound while they wait to reach the head of the queue (their pixels are dropped at once
+too; the queue compacts itself when they pile up).
 
-1. waits until ``max_batch_size`` crops are queued or the oldest queued crop has waited ``max_delay_s``
-   (while the model runs, crops accumulate, so a busy server flushes full batches without waiting);
-2. pops up to ``max_batch_size`` crops, dropping - before any compute - crops whose request was cancelled
-   and crops past their deadline (their futures get :class:`DeadlineExceeded`);
-3. runs ``run_batch(jobs)`` and resolves each crop's asyncio future back on its event loop with
+Two threads do the work, so the model never waits for the host:
+
+1. the *assembly* thread waits until ``max_batch_size`` crops are queued or the oldest queued crop has
+   waited ``max_delay_s`` *and* the model is free (so a busy server still flushes full batches: crops
+   accumulate while the model runs), pops up to ``max_batch_size`` crops, drops - before any compute -
+   abandoned crops and crops past their deadline, and runs ``prepare(jobs)`` (stack the crops, copy them
+   to the device) while the model thread computes the previous batch;
+2. the *model* thread, which alone runs the model, takes the prepared batch (a hand-over slot of one),
+   runs ``compute(prepared)`` and resolves each crop's asyncio future back on its event loop with
    ``loop.call_soon_threadsafe`` (one callback per batch).
+
+With only ``run_batch(jobs)`` (no ``prepare``/``compute``) the assembly step just pops the jobs.
 
 Crops with different iteration counts or refine-only starts share a batch: the engine runs the backbone
 once over the whole batch and the refiners with the batch's largest iteration count, slicing each crop's
@@ -24,6 +37,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
+from typing import Any
 
 from crt6d.service.errors import DeadlineExceeded, InternalError, QueueFull
 from crt6d.service.metrics import ServiceMetrics
@@ -32,130 +46,313 @@ from crt6d.service.schemas import CropJob, CropResult
 log = logging.getLogger(__name__)
 
 RunBatch = Callable[[list[CropJob]], list[CropResult]]
+Prepare = Callable[[list[CropJob]], Any]
+Compute = Callable[[Any], list[CropResult]]
+
+_COMPACT_MIN = 32  # abandoned crops tolerated in the deque before it is rebuilt
+
+
+class Reservation:
+    """Queue slots held by one request between admission and :meth:`Batcher.submit`."""
+
+    __slots__ = ("_batcher", "n")
+
+    def __init__(self, batcher: "Batcher", n: int) -> None:
+        self._batcher = batcher
+        self.n = n
+
+    def release(self) -> None:
+        """Give back what was not handed to crops (idempotent)."""
+        if self.n:
+            n, self.n = self.n, 0
+            self._batcher._release(n)
+
+    def __enter__(self) -> "Reservation":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
 
 
 class Batcher:
     def __init__(
         self,
-        run_batch: RunBatch,
+        run_batch: RunBatch | None = None,
         *,
         max_batch_size: int,
         max_delay_s: float,
         max_queue: int,
+        prepare: Prepare | None = None,
+        compute: Compute | None = None,
         metrics: ServiceMetrics | None = None,
         thread_name: str = "crt6d-model",
     ) -> None:
         if max_batch_size < 1 or max_queue < max_batch_size or max_delay_s < 0:
             raise ValueError("need max_batch_size >= 1, max_queue >= max_batch_size, max_delay_s >= 0")
-        self._run_batch = run_batch
+        if (prepare is None) != (compute is None) or (run_batch is None) == (compute is None):
+            raise ValueError("give run_batch, or prepare and compute")
+        if run_batch is not None:
+            prepare, compute = (lambda jobs: jobs), run_batch
+        self._prepare = prepare
+        self._compute = compute
         self.max_batch_size = max_batch_size
         self.max_delay_s = max_delay_s
         self.max_queue = max_queue
         self._metrics = metrics
         self._queue: collections.deque[CropJob] = collections.deque()
         self._cond = threading.Condition()
+        self._used = 0  # slots held: reserved (not yet submitted) + queued crops nobody gave up on
+        self._live = 0  # queued crops nobody gave up on
+        self._dead = 0  # abandoned crops still in the deque
+        self._pending = 0  # batches popped and not yet computed (the model is free at 0)
+        self._handoff: Any = None  # (jobs, expired, prepared) waiting for the model thread
         self._stopping = False
+        self._assembly_done = False
         self._crops_per_s = 0.0  # EWMA of model throughput, for Retry-After
-        self._thread = threading.Thread(target=self._worker, name=thread_name, daemon=True)
+        self._threads = [
+            threading.Thread(target=self._assembler, name=f"{thread_name}-assembly", daemon=True),
+            threading.Thread(target=self._model_worker, name=thread_name, daemon=True),
+        ]
 
     # ------------------------------------------------------------------------------------- event-loop side
     def start(self) -> None:
-        self._thread.start()
+        for t in self._threads:
+            t.start()
 
     @property
     def depth(self) -> int:
-        return len(self._queue)
+        """Slots in use: reserved by admitted requests plus queued crops still wanted."""
+        return self._used
+
+    @property
+    def queued(self) -> int:
+        """Crops waiting in the queue that someone still waits for (not yet assembled into a batch)."""
+        return self._live
+
+    @property
+    def free(self) -> int:
+        return self.max_queue - self._used
 
     def retry_after_s(self) -> float:
         """Seconds until the current queue has likely drained (at least 1)."""
         rate = self._crops_per_s
         return float(min(60, max(1, math.ceil(self.depth / rate)))) if rate > 0 else 1.0
 
-    def submit(self, jobs: list[CropJob]) -> list[asyncio.Future]:
-        """Queue ``jobs`` (all or none); return one future per job, resolved to a :class:`CropResult`."""
+    def queue_full(self, n: int = 1) -> QueueFull:
+        return QueueFull(
+            f"queue full ({self._used} of {self.max_queue} crops queued or reserved, request has {n})",
+            retry_after_s=self.retry_after_s(),
+        )
+
+    def reserve(self, n: int) -> Reservation:
+        """Hold ``n`` queue slots (all or none) or raise :class:`QueueFull` at once."""
+        with self._cond:
+            if self._stopping:
+                raise InternalError("batcher stopped")
+            if self._used + n > self.max_queue:
+                raise self.queue_full(n)
+            self._used += n
+            used = self._used
+        self._set_depth(used)
+        return Reservation(self, n)
+
+    def _release(self, n: int) -> None:
+        with self._cond:
+            self._used -= n
+            used = self._used
+        self._set_depth(used)
+
+    def submit(self, jobs: list[CropJob], reservation: Reservation | None = None) -> list[asyncio.Future]:
+        """Queue ``jobs`` into ``reservation``'s slots (None: reserve them now, all or none); return one
+        future per job, resolved to a :class:`CropResult`."""
+        if reservation is None:
+            reservation = self.reserve(len(jobs))
+        if reservation.n < len(jobs):
+            raise ValueError(f"reservation of {reservation.n} slots for {len(jobs)} crops")
         loop = asyncio.get_running_loop()
         now = time.monotonic()
         futures = []
         for job in jobs:
             job.loop = loop
             job.future = loop.create_future()
-            job.future.add_done_callback(lambda f, j=job: setattr(j, "cancelled", f.cancelled()))
+            job.future.add_done_callback(lambda f, j=job: self._abandon(j))
             job.enqueued_at = now
+            job.held = job.in_queue = True
             futures.append(job.future)
         with self._cond:
             if self._stopping:
+                for job in jobs:
+                    job.held = job.in_queue = False
                 raise InternalError("batcher stopped")
-            if len(self._queue) + len(jobs) > self.max_queue:
-                raise QueueFull(
-                    f"queue full ({len(self._queue)} of {self.max_queue} crops queued, request has {len(jobs)})",
-                    retry_after_s=self.retry_after_s(),
-                )
+            reservation.n -= len(jobs)  # the slots now belong to the crops
             self._queue.extend(jobs)
-            depth = len(self._queue)
-            self._cond.notify()
-        if self._metrics is not None:
-            self._metrics.queue_depth.set(depth)
+            self._live += len(jobs)
+            self._cond.notify_all()
         return futures
 
+    def _abandon(self, job: CropJob) -> None:
+        """The crop's future is done (result, cancelled, failed): if it still holds a slot, free it."""
+        with self._cond:
+            job.cancelled = True
+            if not job.held:
+                return
+            job.held = False
+            self._used -= 1
+            if job.in_queue:  # still in the deque: drop its pixels now, the deque later
+                job.in_queue = False
+                job.crop = None
+                self._live -= 1
+                self._dead += 1
+                if self._dead > max(_COMPACT_MIN, len(self._queue) // 2):
+                    self._queue = collections.deque(j for j in self._queue if j.in_queue)
+                    self._dead = 0
+            used = self._used
+        self._set_depth(used)
+
+    def _set_depth(self, used: int) -> None:
+        if self._metrics is not None:
+            self._metrics.queue_depth.set(used)
+
     def stop(self, timeout: float | None = None) -> None:
-        """Finish what is queued, then end the worker thread."""
+        """Finish what is queued, then end both threads."""
         with self._cond:
             self._stopping = True
             self._cond.notify_all()
-        if self._thread.is_alive():
-            self._thread.join(timeout)
+        end = None if timeout is None else time.monotonic() + timeout
+        for t in self._threads:
+            if t.is_alive():
+                t.join(None if end is None else max(0.0, end - time.monotonic()))
 
-    # ----------------------------------------------------------------------------------------- worker side
+    # ------------------------------------------------------------------------------------ assembly thread
+    def _pop_dead_head(self) -> None:
+        while self._queue and not self._queue[0].in_queue:
+            self._queue.popleft()
+            self._dead -= 1
+
     def _next_batch(self) -> tuple[list[CropJob], list[CropJob]] | None:
         """Block until a batch is due; return (live jobs, expired jobs) or None when stopping and empty."""
         with self._cond:
-            while not self._queue:
-                if self._stopping:
-                    return None
-                self._cond.wait()
-            while len(self._queue) < self.max_batch_size and not self._stopping:
-                wait = self._queue[0].enqueued_at + self.max_delay_s - time.monotonic()
-                if wait <= 0:
+            while True:
+                self._pop_dead_head()
+                if self._live == 0:
+                    if self._stopping:
+                        return None
+                    self._cond.wait()
+                    continue
+                if self._live >= self.max_batch_size or self._stopping:
                     break
-                self._cond.wait(wait)
+                wait = self._queue[0].enqueued_at + self.max_delay_s - time.monotonic()
+                if wait <= 0 and self._pending == 0:
+                    break
+                self._cond.wait(wait if wait > 0 else None)  # None: until the model is free
             live: list[CropJob] = []
             expired: list[CropJob] = []
             now = time.monotonic()
             while self._queue and len(live) < self.max_batch_size:
                 job = self._queue.popleft()
-                if job.cancelled:
+                if not job.in_queue:
+                    self._dead -= 1
                     continue
+                job.in_queue = False  # out of the deque; its slot is held until the model takes it
+                self._live -= 1
                 if job.deadline is not None and now >= job.deadline:
                     expired.append(job)
                 else:
                     live.append(job)
-            depth = len(self._queue)
-        if self._metrics is not None:
-            self._metrics.queue_depth.set(depth)
+            for job in expired:
+                self._free_slot(job)
+            if live:
+                self._pending += 1
+            used = self._used
+        self._set_depth(used)
         return live, expired
 
-    def _worker(self) -> None:
+    def _free_slot(self, job: CropJob) -> None:
+        """(under the lock) the crop leaves the queue for good"""
+        if job.held:
+            job.held = False
+            self._used -= 1
+
+    def _assembler(self) -> None:
+        try:
+            while True:
+                batch = self._next_batch()
+                if batch is None:
+                    return
+                live, expired = batch
+                prepared: Any = None
+                error: BaseException | None = None
+                if live:
+                    try:
+                        prepared = self._prepare(live)
+                    except Exception as exc:  # a failure fails the batch, not the server
+                        log.exception("assembling a batch of %d crops failed", len(live))
+                        error = exc
+                with self._cond:
+                    while self._handoff is not None:
+                        self._cond.wait()
+                    self._handoff = (live, expired, prepared, error)
+                    self._cond.notify_all()
+        finally:
+            with self._cond:
+                self._assembly_done = True
+                self._cond.notify_all()
+
+    # --------------------------------------------------------------------------------------- model thread
+    def _model_worker(self) -> None:
         while True:
-            batch = self._next_batch()
-            if batch is None:
-                return
-            live, expired = batch
+            with self._cond:
+                while self._handoff is None:
+                    if self._assembly_done:
+                        return
+                    self._cond.wait()
+                live, expired, prepared, error = self._handoff
+                self._handoff = None
+                for job in live:  # taken by the model: out of the queue
+                    self._free_slot(job)
+                used = self._used
+                self._cond.notify_all()
+            self._set_depth(used)
+            n_popped = len(live)
+            if live and error is None:
+                # assembled while the previous batch ran: check again, just before compute
+                now = time.monotonic()
+                keep = [j for j in live if not j.cancelled and (j.deadline is None or now < j.deadline)]
+                if len(keep) < len(live):
+                    expired += [j for j in live if not j.cancelled and j.deadline is not None and now >= j.deadline]
+                    live = keep
+                    if live:
+                        try:
+                            prepared = self._prepare(live)
+                        except Exception as exc:
+                            log.exception("assembling a batch of %d crops failed", len(live))
+                            error = exc
             outcomes: list[tuple[CropJob, object, BaseException | None]] = [
                 (job, None, DeadlineExceeded("deadline expired while queued")) for job in expired
             ]
+            if n_popped and not live:
+                with self._cond:
+                    self._pending -= 1
+                    self._cond.notify_all()
             if live:
                 start = time.monotonic()
                 try:
-                    results = self._run_batch(live)
+                    if error is not None:
+                        raise error
+                    results = self._compute(prepared)
                     if len(results) != len(live):
-                        raise RuntimeError(f"run_batch returned {len(results)} results for {len(live)} jobs")
+                        raise RuntimeError(f"model returned {len(results)} results for {len(live)} jobs")
                     outcomes += [(job, res, None) for job, res in zip(live, results)]
                 except Exception as exc:  # a model failure fails the batch, not the server
-                    log.exception("model batch of %d crops failed", len(live))
+                    if exc is not error:
+                        log.exception("model batch of %d crops failed", len(live))
                     outcomes += [(job, None, InternalError(f"model failure: {type(exc).__name__}")) for job in live]
                 elapsed = time.monotonic() - start
                 rate = len(live) / max(elapsed, 1e-6)
                 self._crops_per_s = rate if self._crops_per_s == 0 else 0.8 * self._crops_per_s + 0.2 * rate
+                with self._cond:
+                    self._pending -= 1
+                    self._cond.notify_all()
             self._resolve(outcomes)
 
     @staticmethod

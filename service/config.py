@@ -47,6 +47,12 @@ class ServiceConfig(BaseSettings):
         64 * 1024 * 1024, ge=1024, description="upper bound of a gRPC message (the image limits may lower it)"
     )
     stream_max_inflight: int = Field(8, ge=1, description="frames of one gRPC stream processed at once")
+    stream_mode: Literal["in_order", "latest"] = Field(
+        "in_order",
+        description="gRPC streams: in_order answers every frame in order; latest (live cameras) answers only the "
+        "newest frame when the model is behind and reports the skipped ones (dropped_frame_ids); a call's "
+        "crt6d-stream-mode metadata overrides it",
+    )
     grpc_max_concurrent_rpcs: int = Field(
         64, ge=1, description="gRPC calls (streams included) served at once; more get RESOURCE_EXHAUSTED"
     )

@@ -290,6 +290,23 @@ class PoseService:
         await asyncio.to_thread(self.batcher.stop, 5.0)
         self._pool.shutdown(wait=False, cancel_futures=True)
 
+    async def offload(self, fn, *args):
+        """Run ``fn(*args)`` in the decode pool (parsing, base64): CPU work stays off the event loop. It counts
+        against ``max_decode_queue`` like a decode (:class:`QueueFull` when that is full)."""
+        loop = asyncio.get_running_loop()
+        self._enter_decode()
+        job = self._pool.submit(fn, *args)
+        job.add_done_callback(lambda _: loop.call_soon_threadsafe(self._decoded))
+        return await asyncio.wrap_future(job)
+
+    def _enter_decode(self) -> None:
+        if self._decoding >= self.config.max_decode_queue:
+            raise QueueFull(
+                f"decode queue full ({self._decoding} of {self.config.max_decode_queue} requests)",
+                retry_after_s=1.0,
+            )
+        self._decoding += 1
+
     # ------------------------------------------------------------------------------------------ queries
     def list_objects(self) -> list[ObjectInfo]:
         return self.engine.object_infos()
@@ -394,16 +411,28 @@ class PoseService:
             check_bbox_in_image(b, w, h, f"detections[{i}].bbox")
         return self.engine.make_crops(image, parsed.bboxes)
 
+    def admit(self, n: int = 1) -> None:
+        """Raise :class:`QueueFull` when ``n`` crops would not fit in the queue now (a cheap early check a
+        transport may run before it reads or parses a request)."""
+        if n > self.batcher.free:
+            raise self.batcher.queue_full(n)
+
     async def _run(self, request: EstimateRequest, started: float) -> EstimateResult:
         opts = request.options or EstimateOptions()
         parsed = self._parse(request, started)
+        # admission before work: the crops' queue slots are held before the image is decoded, so a full
+        # queue answers at once and decodes nothing; they go back when the request ends early
+        n = len(parsed.obj_idx)
+        reservation = self.batcher.reserve(n) if n else None
+        try:
+            return await self._decode_and_run(request, opts, parsed, reservation, started)
+        finally:
+            if reservation is not None:
+                reservation.release()
+
+    async def _decode_and_run(self, request, opts, parsed: _Parsed, reservation, started: float) -> EstimateResult:
         loop = asyncio.get_running_loop()
-        if self._decoding >= self.config.max_decode_queue:
-            raise QueueFull(
-                f"decode queue full ({self._decoding} of {self.config.max_decode_queue} requests)",
-                retry_after_s=1.0,
-            )
-        self._decoding += 1
+        self._enter_decode()
         job = self._pool.submit(self._prepare, request, parsed)
         # counted until the thread is done with it, even when the caller gives up first
         job.add_done_callback(lambda _: loop.call_soon_threadsafe(self._decoded))
@@ -423,7 +452,7 @@ class PoseService:
                 )
                 for i in range(len(crops))
             ]
-            futures = self.batcher.submit(jobs)
+            futures = self.batcher.submit(jobs, reservation)
             timeout = None if parsed.deadline is None else max(0.0, parsed.deadline - time.monotonic())
             try:
                 results = await asyncio.wait_for(asyncio.gather(*futures), timeout=timeout)
@@ -431,7 +460,7 @@ class PoseService:
                 raise DeadlineExceeded("deadline expired while waiting for the model") from None
             finally:
                 for fut in futures:
-                    fut.cancel()  # no-op when done; drops still-queued crops otherwise
+                    fut.cancel()  # no-op when done; frees the slots of still-queued crops at once
         for i, r in enumerate(results):
             parts = (r.R, r.t) if r.kp2d is None else (r.R, r.t, r.kp2d)
             if not all(np.isfinite(p).all() for p in parts):

@@ -17,6 +17,7 @@ calls it serves at once (``maximum_concurrent_rpcs``; more get RESOURCE_EXHAUSTE
 from __future__ import annotations
 
 import asyncio
+import collections
 import dataclasses
 import logging
 import math
@@ -42,6 +43,8 @@ from crt6d.service.schemas import (
 
 log = logging.getLogger(__name__)
 
+STREAM_MODE_KEY = "crt6d-stream-mode"  # call metadata: a stream's mode (default: the server's stream_mode)
+STREAM_MODES = ("in_order", "latest")
 SERVICE_NAME = pose_service_pb2.DESCRIPTOR.services_by_name["PoseEstimator"].full_name  # crt6d.v1.PoseEstimator
 
 
@@ -151,31 +154,100 @@ class PoseEstimatorServicer(pose_service_pb2_grpc.PoseEstimatorServicer):
                 frame_id=msg.frame_id, request_id=msg.request_id, error=error_to_proto(exc, rid)
             )
 
+    def _stream_mode(self, context) -> str:
+        mode = self.service.config.stream_mode
+        try:
+            md = dict(context.invocation_metadata() or ())
+        except Exception:  # noqa: BLE001 - a context without metadata
+            md = {}
+        want = md.get(STREAM_MODE_KEY, mode)
+        if want not in STREAM_MODES:
+            raise InvalidArgument(f"must be one of {', '.join(STREAM_MODES)}, got {want!r}", field=STREAM_MODE_KEY)
+        return want
+
     async def StreamEstimate(self, request_iterator, context):
-        pending: asyncio.Queue = asyncio.Queue(maxsize=self.service.config.stream_max_inflight)
-        tasks: list[asyncio.Task] = []
+        """Exactly ``stream_max_inflight`` frames of the stream are in flight at most (admitted, running or
+        answered but not yet written); only frames not yet written are referenced, so memory does not grow
+        with the length of the stream. Mode ``in_order`` answers every frame in frame order; ``latest``
+        (live cameras) keeps, while the window is full, only the newest waiting frame, answers it and
+        reports the frames it replaced in ``dropped_frame_ids``."""
+        window = self.service.config.stream_max_inflight
+        latest = self._stream_mode(context) == "latest"
+        slots = asyncio.Semaphore(window)
+        order: collections.deque = collections.deque()  # (task, dropped ids) in frame order
+        ready = asyncio.Event()  # order has an entry, or the reader ended
+        waiting: list = []  # latest mode: [msg, dropped ids] of the newest frame waiting for a slot
+        wake = asyncio.Event()  # latest mode: a frame waits
+        taken = asyncio.Event()  # latest mode: the waiting frame was started
+        state = {"done": False}
+
+        def launch(msg, dropped) -> None:
+            order.append((asyncio.ensure_future(self._frame(msg, context)), dropped))
+            ready.set()
+
+        async def read_in_order() -> None:
+            async for msg in request_iterator:
+                await slots.acquire()
+                launch(msg, ())
+
+        async def read_latest() -> None:
+            async def start_waiting() -> None:
+                while True:
+                    await wake.wait()
+                    await slots.acquire()
+                    wake.clear()
+                    if not waiting:
+                        slots.release()
+                        continue
+                    msg, dropped = waiting.pop()
+                    launch(msg, dropped)
+                    taken.set()
+
+            starter = asyncio.ensure_future(start_waiting())
+            try:
+                async for msg in request_iterator:
+                    if waiting:  # the model is behind: the newer frame replaces the waiting one
+                        old, dropped = waiting.pop()
+                        waiting.append((msg, [*dropped, old.frame_id]))
+                    else:
+                        waiting.append((msg, []))
+                    wake.set()
+                while waiting:  # the last frame is answered too
+                    taken.clear()
+                    await taken.wait()
+            finally:
+                starter.cancel()
 
         async def read() -> None:
             try:
-                async for msg in request_iterator:
-                    task = asyncio.ensure_future(self._frame(msg, context))
-                    tasks.append(task)
-                    await pending.put(task)
+                await (read_latest() if latest else read_in_order())
             finally:
-                await pending.put(None)
+                state["done"] = True
+                ready.set()
 
         reader = asyncio.ensure_future(read())
         try:
             while True:
-                task = await pending.get()
-                if task is None:
-                    break
-                yield await task
+                if not order:
+                    if state["done"]:
+                        break
+                    ready.clear()
+                    await ready.wait()
+                    continue
+                task, dropped = order[0]
+                result = await task
+                order.popleft()
+                if dropped:
+                    result.dropped_frame_ids.extend(int(f) for f in dropped)
+                del task
+                yield result
+                slots.release()
             await reader  # surfaces a broken request stream
         finally:
             reader.cancel()
-            for task in tasks:
+            for task, _ in order:
                 task.cancel()
+            order.clear()
 
     async def ListObjects(self, request, context):
         out = pose_pb2.ListObjectsResponse(model=model_info_to_proto(self.service.model_info))

@@ -15,6 +15,9 @@
 
 from __future__ import annotations
 
+import base64
+import binascii
+
 import os
 import struct
 
@@ -201,6 +204,11 @@ def decode_image(image: ImageInput, *, max_bytes: int, max_pixels: int) -> np.nd
             )
         return np.frombuffer(image.raw_rgb, dtype=np.uint8).reshape(h, w, 3)
     data = image.encoded
+    if image.base64 is not None:
+        try:
+            data = base64.b64decode(image.base64, validate=True)
+        except (binascii.Error, ValueError):
+            raise ImageDecodeError("is not valid base64", field="image") from None
     if not data:
         raise ImageDecodeError("no image bytes", field="image")
     if len(data) > max_bytes:

@@ -10,8 +10,7 @@ pydantic only checks JSON types here.
 
 from __future__ import annotations
 
-import base64
-import binascii
+import asyncio
 import dataclasses
 import json
 import logging
@@ -328,31 +327,38 @@ async def _read_multipart(request: Request, content_type: str) -> tuple[bytes, b
     return bytes(parts["image"]), bytes(parts["request"])
 
 
+def _parse_json(model: type[_Model], raw: bytes) -> _Model:
+    try:
+        return model.model_validate_json(raw)
+    except ValidationError as exc:
+        raise _from_validation_error(exc) from None
+
+
 async def _read_request(request: Request, service: PoseService) -> EstimateRequest:
-    """The body (its size is enforced while it streams in, by :class:`GuardMiddleware`) -> EstimateRequest."""
+    """The body (its size is enforced while it streams in, by :class:`GuardMiddleware`) -> EstimateRequest.
+    JSON parsing runs in the decode pool, not on the event loop; the base64 image is decoded there too, later,
+    after the request's crops were admitted to the queue (:meth:`PoseService.estimate`)."""
     content_type = request.headers.get("content-type", "")
     ctype = content_type.split(";")[0].strip().lower()
     if ctype == "multipart/form-data":
         data, raw = await _read_multipart(request, content_type)
-        try:
-            meta = EstimateMeta.model_validate_json(raw)
-        except ValidationError as exc:
-            raise _from_validation_error(exc) from None
+        meta = await service.offload(_parse_json, EstimateMeta, raw)
         return to_request(meta, ImageInput(encoded=data))
     if ctype not in JSON_TYPES:
         raise UnsupportedMediaType(
             f"Content-Type {ctype!r} is not application/json or multipart/form-data", field="content-type"
         )
     body = await request.body()
-    try:
-        parsed = EstimateBody.model_validate_json(body)
-    except ValidationError as exc:
-        raise _from_validation_error(exc) from None
-    try:
-        data = base64.b64decode(parsed.image, validate=True)
-    except (binascii.Error, ValueError):
-        raise ImageDecodeError("is not valid base64", field="image") from None
-    return to_request(parsed, ImageInput(encoded=data))
+    parsed = await service.offload(_parse_json, EstimateBody, body)
+    return to_request(parsed, ImageInput(base64=parsed.image))
+
+
+async def _disconnected(receive) -> None:
+    """Returns when the client has gone (the ASGI ``http.disconnect`` after the body was read)."""
+    while True:
+        message = await receive()
+        if message["type"] == "http.disconnect":
+            return
 
 
 # ------------------------------------------------------------------------------------------ the guard
@@ -513,13 +519,31 @@ def create_app(service: PoseService, *, auth: TokenAuth | None = None) -> FastAP
         started = time.monotonic()
         rid = _request_id(request)
         try:
+            service.admit(1)  # a full queue answers before the body is read or parsed
             req = await _read_request(request, service)
         except ServiceError as exc:
             service.record(TRANSPORT, exc, started)
             return error_response(exc, rid)
         req.call_id = rid
+        # a client that disconnects cancels its request: its crops leave the queue at once
+        work = asyncio.ensure_future(service.estimate(req, TRANSPORT))
+        gone = asyncio.ensure_future(_disconnected(request.receive))
         try:
-            result = await service.estimate(req, TRANSPORT)
+            await asyncio.wait((work, gone), return_when=asyncio.FIRST_COMPLETED)
+        except asyncio.CancelledError:
+            work.cancel()
+            raise
+        finally:
+            gone.cancel()
+        if not work.done():
+            work.cancel()
+            try:
+                await work
+            except (asyncio.CancelledError, Exception):
+                pass
+            return Response(status_code=499)  # nobody reads it: the client is gone
+        try:
+            result = work.result()
         except ServiceError as exc:
             return error_response(exc, rid)
         return SafeJSONResponse(result_to_json(result))

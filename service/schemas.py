@@ -20,9 +20,11 @@ import numpy as np
 # ----------------------------------------------------------------------------------------------- request
 @dataclass
 class ImageInput:
-    """Either encoded file bytes (PNG/JPEG/...) or raw RGB8 pixels with their size."""
+    """Encoded file bytes (PNG/JPEG/...), the same base64-encoded (decoded in the decode pool, after
+    admission), or raw RGB8 pixels with their size."""
 
     encoded: bytes | None = None
+    base64: str | bytes | None = None
     raw_rgb: bytes | None = None
     raw_width: int = 0
     raw_height: int = 0
@@ -149,7 +151,9 @@ class CropJob:
     enqueued_at: float = 0.0
     future: asyncio.Future | None = None
     loop: asyncio.AbstractEventLoop | None = None
-    cancelled: bool = False  # set on the loop when the request gave up (future cancelled)
+    cancelled: bool = False  # set on the loop when the future is done (the request gave up, or it finished)
+    held: bool = False  # holds a queue slot (not yet taken by the model, nobody gave up on it)
+    in_queue: bool = False  # in the batcher's deque (not yet assembled into a batch)
 
 
 @dataclass

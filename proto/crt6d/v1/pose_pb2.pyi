@@ -175,16 +175,18 @@ class Error(_message.Message):
     def __init__(self, code: _Optional[str] = ..., http_status: _Optional[int] = ..., message: _Optional[str] = ..., field: _Optional[str] = ..., reason: _Optional[str] = ..., retry_after_s: _Optional[float] = ...) -> None: ...
 
 class StreamEstimateResponse(_message.Message):
-    __slots__ = ("frame_id", "request_id", "response", "error")
+    __slots__ = ("frame_id", "request_id", "response", "error", "dropped_frame_ids")
     FRAME_ID_FIELD_NUMBER: _ClassVar[int]
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     RESPONSE_FIELD_NUMBER: _ClassVar[int]
     ERROR_FIELD_NUMBER: _ClassVar[int]
+    DROPPED_FRAME_IDS_FIELD_NUMBER: _ClassVar[int]
     frame_id: int
     request_id: str
     response: EstimateResponse
     error: Error
-    def __init__(self, frame_id: _Optional[int] = ..., request_id: _Optional[str] = ..., response: _Optional[_Union[EstimateResponse, _Mapping]] = ..., error: _Optional[_Union[Error, _Mapping]] = ...) -> None: ...
+    dropped_frame_ids: _containers.RepeatedScalarFieldContainer[int]
+    def __init__(self, frame_id: _Optional[int] = ..., request_id: _Optional[str] = ..., response: _Optional[_Union[EstimateResponse, _Mapping]] = ..., error: _Optional[_Union[Error, _Mapping]] = ..., dropped_frame_ids: _Optional[_Iterable[int]] = ...) -> None: ...
 
 class ListObjectsRequest(_message.Message):
     __slots__ = ()
