@@ -8,7 +8,9 @@ The server is a real ``crt6d serve`` subprocess (so client and server do not sha
 asyncio (httpx / grpc.aio) in this process, sending the bundled sample image with ``--detections`` boxes
 per request (request bodies are built once). The offline column times ``Engine.run_batch`` (crop tensors
 in, poses out; no image decoding or cropping) in this process, with the server stopped. Prints a markdown
-table. Throughput depends on the machine: say which one when you quote it.
+table, then the overload row (``--overload-clients`` REST clients that retry at once on 429: goodput) and
+the stream row (one gRPC stream of ``--stream-frames`` frames: frames/s, latency, the server's RSS at the
+start and end). Throughput depends on the machine: say which one when you quote it.
 """
 
 from __future__ import annotations
@@ -45,6 +47,17 @@ def _payload(n_det: int) -> tuple[bytes, dict]:
     for i, d in enumerate(dets):  # distinct crops
         d["bbox"] = [d["bbox"][0] + i, d["bbox"][1], d["bbox"][2], d["bbox"][3]]
     return png, {"camera": req["camera"], "detections": dets, "options": {}}
+
+
+def _fit_objects(meta: dict, url: str) -> dict:
+    """Detections whose obj_id the served model does not know get known ids (a random-weight checkpoint
+    serves the procedural objects, the sample request names LM-O objects)."""
+    import httpx
+
+    known = [o["obj_id"] for o in httpx.get(f"{url}/v1/objects", timeout=30).json()["objects"]]
+    dets = [dict(d, obj_id=d["obj_id"] if d["obj_id"] in known else known[i % len(known)])
+            for i, d in enumerate(meta["detections"])]
+    return {**meta, "detections": dets}
 
 
 def _grpc_request(png: bytes, meta: dict):
@@ -110,6 +123,84 @@ async def _cell(transport: str, http_url: str, grpc_target: str, png: bytes, met
     }
 
 
+async def _overload(http_url: str, png: bytes, meta: dict, clients: int, duration: float) -> dict:
+    """``clients`` REST clients that retry at once on 429: goodput (answered crops/s) and rejections."""
+    import httpx
+
+    body = json.dumps({**meta, "image": base64.b64encode(png).decode()}).encode()
+    ok = rejected = failed = 0
+    lat: list[float] = []
+    async with httpx.AsyncClient(base_url=http_url, timeout=60,
+                                 limits=httpx.Limits(max_connections=clients + 4)) as http:
+        async def worker(stop_at: float) -> None:
+            nonlocal ok, rejected, failed
+            while time.monotonic() < stop_at:
+                t0 = time.perf_counter()
+                try:
+                    r = await http.post("/v1/estimate", content=body, headers={"content-type": "application/json"})
+                except httpx.HTTPError:
+                    failed += 1
+                    continue
+                if r.status_code == 200:
+                    ok += 1
+                    lat.append(time.perf_counter() - t0)
+                elif r.status_code == 429:
+                    rejected += 1  # and retry at once
+                else:
+                    failed += 1
+
+        t0 = time.monotonic()
+        await asyncio.gather(*[worker(t0 + duration) for _ in range(clients)])
+        elapsed = time.monotonic() - t0
+    return {"clients": clients, "goodput_crops_per_s": ok * len(meta["detections"]) / elapsed,
+            "answered_per_s": ok / elapsed, "rejected_per_s": rejected / elapsed, "failed": failed,
+            "p50_ms": float(np.percentile(lat, 50) * 1e3) if lat else float("nan"),
+            "p99_ms": float(np.percentile(lat, 99) * 1e3) if lat else float("nan")}
+
+
+def _rss_mb(pid: int) -> float:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
+async def _stream(grpc_target: str, png: bytes, meta: dict, frames: int, pid: int) -> dict:
+    """One gRPC StreamEstimate of ``frames`` frames (in order): frames/s, per-frame latency, server RSS."""
+    import grpc
+
+    from crt6d.proto.crt6d.v1 import pose_pb2, pose_service_pb2_grpc
+
+    base = _grpc_request(png, meta)
+    sent: dict[int, float] = {}
+    lat: list[float] = []
+    errors = 0
+
+    async def gen():
+        for i in range(frames):
+            msg = pose_pb2.EstimateRequest()
+            msg.CopyFrom(base)
+            msg.frame_id = i
+            sent[i] = time.perf_counter()
+            yield msg
+
+    rss_start = _rss_mb(pid)
+    async with grpc.aio.insecure_channel(grpc_target) as ch:
+        stub = pose_service_pb2_grpc.PoseEstimatorStub(ch)
+        t0 = time.monotonic()
+        async for r in stub.StreamEstimate(gen(), timeout=3600):
+            lat.append(time.perf_counter() - sent.pop(r.frame_id))
+            errors += r.WhichOneof("result") == "error"
+        elapsed = time.monotonic() - t0
+    return {"frames": frames, "frames_per_s": frames / elapsed, "errors": errors,
+            "p50_ms": float(np.percentile(lat, 50) * 1e3) if lat else float("nan"),
+            "p99_ms": float(np.percentile(lat, 99) * 1e3) if lat else float("nan"),
+            "rss_start_mb": rss_start, "rss_end_mb": _rss_mb(pid)}
+
+
 def _model_stats(text: str) -> tuple[float, float, float]:
     """(seconds in backbone + refiners, batches, crops) from the server's /metrics."""
     busy = batches = crops = 0.0
@@ -123,7 +214,7 @@ def _model_stats(text: str) -> tuple[float, float, float]:
     return busy, batches, crops
 
 
-def _offline(checkpoint: Path, batch: int, threads: int, seconds: float) -> float:
+def _offline(checkpoint: Path, batch: int, threads: int, seconds: float, device: str = "cpu") -> float:
     """Model crops/s at ``batch`` through Engine.run_batch (what the batcher calls)."""
     import torch
 
@@ -131,7 +222,7 @@ def _offline(checkpoint: Path, batch: int, threads: int, seconds: float) -> floa
     from crt6d.service.schemas import CropJob
 
     torch.set_num_threads(threads)
-    eng = load_engine(checkpoint, device="cpu")
+    eng = load_engine(checkpoint, device=device)
     s = eng.input_size
     rng = np.random.default_rng(0)
     K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]])
@@ -141,18 +232,19 @@ def _offline(checkpoint: Path, batch: int, threads: int, seconds: float) -> floa
         eng.run_batch(jobs)
     n, t0 = 0, time.monotonic()
     while time.monotonic() - t0 < seconds or n < 5 * batch:
-        eng.run_batch(jobs)
+        eng.run_batch(eng.prepare(jobs))  # assembly + compute, as the batcher's two threads do
         n += batch
     return n / (time.monotonic() - t0)
 
 
-def _start_server(checkpoint: Path, max_batch: int, delay_ms: float, threads: int) -> tuple[subprocess.Popen, str, str]:
+def _start_server(checkpoint: Path, max_batch: int, delay_ms: float, threads: int, device: str = "cpu",
+                  max_queue: int = 4096) -> tuple[subprocess.Popen, str, str]:
     import httpx
 
     hp, gp = _free_port(), _free_port()
     cmd = [sys.executable, "-m", "crt6d.client.cli", "serve", "--checkpoint", str(checkpoint), "--host", "127.0.0.1",
-           "--http-port", str(hp), "--grpc-port", str(gp), "--device", "cpu", "--torch-threads", str(threads),
-           "--max-batch-size", str(max_batch), "--max-delay-ms", str(delay_ms), "--max-queue", "4096",
+           "--http-port", str(hp), "--grpc-port", str(gp), "--device", device, "--torch-threads", str(threads),
+           "--max-batch-size", str(max_batch), "--max-delay-ms", str(delay_ms), "--max-queue", str(max_queue),
            "--log-level", "warning"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     url = f"http://127.0.0.1:{hp}"
@@ -189,6 +281,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-batch-size", type=int, default=16)
     p.add_argument("--max-delay-ms", type=float, default=5.0)
     p.add_argument("--threads", type=int, default=2, help="torch threads (server and offline)")
+    p.add_argument("--device", default="cpu", help="cpu or cuda (server and offline)")
+    p.add_argument("--modes", nargs="+", default=["on", "off"], choices=["on", "off"],
+                   help="dynamic batching on (max batch --max-batch-size) and/or off (max batch 1)")
+    p.add_argument("--overload-clients", type=int, default=64,
+                   help="the overload row: clients retrying at once on 429 (0 = skip)")
+    p.add_argument("--overload-queue", type=int, default=64, help="server --max-queue in the overload row")
+    p.add_argument("--stream-frames", type=int, default=500, help="frames of the stream row (0 = skip)")
     p.add_argument("--json", type=Path, help="also write the rows as JSON")
     args = p.parse_args(argv)
 
@@ -198,20 +297,35 @@ def main(argv: list[str] | None = None) -> int:
 
         ckpt = make_random_checkpoint(Path(tempfile.mkdtemp()) / f"random-{args.preset}.safetensors", preset=args.preset)
     png, meta = _payload(args.detections)
-    modes = [("on", args.max_batch_size, args.max_delay_ms), ("off", 1, 0.0)]
+    modes = [m for m in [("on", args.max_batch_size, args.max_delay_ms), ("off", 1, 0.0)] if m[0] in args.modes]
     rows = []
     offline = {}
     for mode, batch, delay in modes:
         # offline right before the served cells of the same batch size (the machine's load drifts)
-        offline[batch] = _offline(ckpt, batch, args.threads, max(2.0, args.duration))
-        proc, url, target = _start_server(ckpt, batch, delay, args.threads)
+        offline[batch] = _offline(ckpt, batch, args.threads, max(min(2.0, 4 * args.duration), args.duration), args.device)
+        proc, url, target = _start_server(ckpt, batch, delay, args.threads, args.device)
         try:
+            meta = _fit_objects(meta, url)
             for transport in args.transports:
                 for c in args.concurrency:
                     r = asyncio.run(_cell(transport, url, target, png, meta, c, args.duration))
                     rows.append({"transport": transport, "batching": mode, "max_batch": batch, "clients": c, **r,
                                  "offline_crops_per_s": offline[batch]})
                     print(f"  {transport} batching={mode} clients={c}: {r['crops_per_s']:.1f} crops/s", file=sys.stderr)
+        finally:
+            _stop(proc)
+    extra = {}
+    if args.overload_clients or args.stream_frames:
+        proc, url, target = _start_server(ckpt, args.max_batch_size, args.max_delay_ms, args.threads, args.device,
+                                          max_queue=max(args.overload_queue, args.max_batch_size))
+        try:
+            meta = _fit_objects(meta, url)
+            if args.overload_clients:
+                extra["overload"] = asyncio.run(_overload(url, png, meta, args.overload_clients, args.duration))
+                print(f"  overload {args.overload_clients} clients: "
+                      f"{extra['overload']['goodput_crops_per_s']:.1f} crops/s goodput", file=sys.stderr)
+            if args.stream_frames:
+                extra["stream"] = asyncio.run(_stream(target, png, meta, args.stream_frames, proc.pid))
         finally:
             _stop(proc)
 
@@ -228,8 +342,19 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['crops_per_s']:.1f} | {r['p50_ms']:.1f} | {r['p99_ms']:.1f} | {r['errors']} | "
               f"{r['mean_batch']:.1f} | {100 * r['model_busy']:.0f}% | "
               f"{r['offline_crops_per_s']:.1f} ({r['max_batch']}) | {100 * r['crops_per_s'] / r['offline_crops_per_s']:.0f}% |")
+    if "overload" in extra:
+        o = extra["overload"]
+        print(f"\noverload (REST, {o['clients']} clients retrying at once on 429, --max-queue {args.overload_queue}): "
+              f"goodput {o['goodput_crops_per_s']:.1f} crops/s, {o['answered_per_s']:.1f} answered/s, "
+              f"{o['rejected_per_s']:.1f} rejected/s, p50 {o['p50_ms']:.1f} ms, p99 {o['p99_ms']:.1f} ms, "
+              f"{o['failed']} failed")
+    if "stream" in extra:
+        st = extra["stream"]
+        print(f"\nstream (gRPC, {st['frames']} frames in order): {st['frames_per_s']:.1f} frames/s, "
+              f"p50 {st['p50_ms']:.1f} ms, p99 {st['p99_ms']:.1f} ms, {st['errors']} errors, server RSS "
+              f"{st['rss_start_mb']:.0f} MB at the start, {st['rss_end_mb']:.0f} MB at the end")
     if args.json:
-        args.json.write_text(json.dumps(rows, indent=1))
+        args.json.write_text(json.dumps({"rows": rows, "offline_crops_per_s": offline, **extra}, indent=1))
     return 0
 
 

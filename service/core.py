@@ -196,7 +196,8 @@ class PoseService:
             engine.n_refiners if config.max_iterations is None else min(config.max_iterations, engine.n_refiners)
         )
         self.batcher = Batcher(
-            self._run_batch,
+            prepare=self._prepare_batch,
+            compute=self._run_batch,
             max_batch_size=config.max_batch_size,
             max_delay_s=config.max_delay_ms / 1000.0,
             max_queue=config.max_queue,
@@ -499,7 +500,12 @@ class PoseService:
             t=r.t[-1].tolist(), score=parsed.scores[i], iterations_run=len(r.R) - 1, trace=trace,
         )
 
-    # ------------------------------------------------------------------------------------ model thread
+    # ------------------------------------------------------------------------- assembly and model threads
+    def _prepare_batch(self, jobs: list[CropJob]):
+        """Assembly thread: the engine stacks the crops and copies them to the device ahead of the model."""
+        prepare = getattr(self.engine, "prepare", None)
+        return jobs if prepare is None else prepare(jobs)
+
     def _run_batch(self, jobs: list[CropJob]) -> list[CropResult]:
         results, timing = self.engine.run_batch(jobs)
         if not self._ready:  # warm-up batches stay out of the metrics

@@ -21,7 +21,9 @@ import torch
 from crt6d.model.inference import (  # noqa: F401  (resolve_* re-exported for callers of the engine)
     BatchTiming,
     CropInput,
+    CropOutput,
     InferenceCore,
+    _index_batch,
     resolve_device,
     resolve_precision,
 )
@@ -56,6 +58,7 @@ class Engine:
         random_weights: bool = False,
     ) -> None:
         self.core = InferenceCore(model, objects, device, autocast_dtype, channels_last)
+        self._copy_stream = None  # CUDA: the host-to-device stream of the assembly thread
         self.model = self.core.model
         self.objects = objects
         self.device = self.core.device
@@ -103,9 +106,44 @@ class Engine:
         """The core's warm-up crops (the service runs them through its batcher)."""
         return self.core.dummy_inputs(batch)
 
+    def prepare(self, jobs: list[CropJob]) -> "PreparedBatch":
+        """Assembly thread: stack the crops and copy them and the per-crop tensors to the device, while the
+        model thread computes the previous batch. On CUDA the crops go through pinned host memory with a
+        non-blocking copy on a dedicated stream (the compute stream waits for it with an event); on the CPU
+        it is the inference core's packing, unchanged."""
+        out = PreparedBatch(jobs)
+        core, dev = self.core, self.device
+        stacked = np.stack([j.crop for j in jobs])
+        event = None
+        with torch.inference_mode():
+            if dev.type == "cuda":
+                if self._copy_stream is None:
+                    self._copy_stream = torch.cuda.Stream(dev)
+                host = torch.from_numpy(stacked).pin_memory()
+                with torch.cuda.stream(self._copy_stream):
+                    x = host.to(dev, non_blocking=True).permute(0, 3, 1, 2).float().div_(255.0)
+                    images = x.contiguous(memory_format=torch.channels_last) if self.channels_last else x.contiguous()
+                    tensors = self._small_tensors(jobs)
+                    event = torch.cuda.Event()
+                    event.record(self._copy_stream)
+            else:
+                images = core.pack(stacked)
+                tensors = self._small_tensors(jobs)
+        out.tensors = (images, *tensors)
+        out.event = event
+        return out
+
+    def _small_tensors(self, jobs):
+        core = self.core
+        obj_idx = torch.tensor([int(c.obj_idx) for c in jobs], dtype=torch.long).to(self.device)
+        return obj_idx, core._tensor([c.box for c in jobs]), core._tensor([c.K for c in jobs])
+
     def run_batch(self, jobs: list[CropJob]) -> tuple[list[CropResult], BatchTiming]:
-        """Run the model on ``jobs`` (batcher thread only)."""
-        outs, timing = self.core.run(jobs)
+        """Run the model on ``jobs`` (model thread only); ``jobs`` from :meth:`prepare` come assembled."""
+        if isinstance(jobs, PreparedBatch) and jobs.tensors is not None:
+            outs, timing = self._run_prepared(jobs)
+        else:
+            outs, timing = self.core.run(jobs)
         t0_queue = [j.enqueued_at for j in jobs]
         start = time.monotonic() - timing.total_s
         results = [
@@ -113,6 +151,53 @@ class Engine:
             for o, q in zip(outs, t0_queue)
         ]
         return results, timing
+
+    def _run_prepared(self, batch: "PreparedBatch") -> tuple[list[CropOutput], BatchTiming]:
+        """:meth:`InferenceCore.run` after its packing step (the same operations, in the same order)."""
+        core, dev, crops = self.core, self.device, list(batch)
+        t0 = time.monotonic()
+        B = len(crops)
+        with torch.inference_mode():
+            if batch.event is not None:
+                torch.cuda.current_stream(dev).wait_event(batch.event)
+            images, obj_idx, box, K = batch.tensors
+            if dev.type == "cuda":  # the tensors came from another stream: keep them alive for this one
+                for t in batch.tensors:
+                    t.record_stream(torch.cuda.current_stream(dev))
+            feats = core.encode(images)
+            core.sync()
+            t1 = time.monotonic()
+            refine = np.array([c.init_R is not None for c in crops])
+            outs: list[CropOutput | None] = [None] * B
+            for mode in (False, True):
+                idx = np.flatnonzero(refine == mode)
+                if len(idx) == 0:
+                    continue
+                sel = None if len(idx) == B else torch.from_numpy(idx).to(dev)
+                take = (lambda x: x) if sel is None else (lambda x, sel=sel: _index_batch(x, sel, B))
+                init_R = init_t = None
+                if mode:
+                    init_R = core._tensor([crops[i].init_R for i in idx])
+                    init_t = core._tensor([crops[i].init_t for i in idx])
+                n_iter = max(int(crops[i].n_iter) for i in idx)
+                out = core.decode(take(feats), take(obj_idx), take(box), take(K), init_R, init_t, n_iter)
+                R = out.R.float().cpu().numpy().astype(np.float64)
+                t = out.t.float().cpu().numpy().astype(np.float64)
+                want_kp = any(crops[i].keypoints for i in idx) and out.kp2d is not None
+                kp = out.kp2d.float().cpu().numpy() if want_kp else None
+                for row, i in enumerate(idx):
+                    T = int(crops[i].n_iter) + 1
+                    outs[i] = CropOutput(R[row, :T], t[row, :T],
+                                         kp[row, :T] if (kp is not None and crops[i].keypoints) else None)
+            t2 = time.monotonic()
+        return outs, BatchTiming(backbone_s=t1 - t0, refiners_s=t2 - t1, total_s=time.monotonic() - t0)
+
+
+class PreparedBatch(list):
+    """The jobs of one batch plus their device tensors (from :meth:`Engine.prepare`)."""
+
+    tensors: tuple | None = None
+    event: object = None
 
 
 # ------------------------------------------------------------------------------------------------ loading

@@ -252,3 +252,20 @@ def test_disconnect_and_cancel_free_slots_at_once(gated3):
     time.sleep(0.2)
     assert s.gated.crops_run == ran + 3 and b.depth == 0
 
+
+# ---------------------------------------------------------------------------------------- assembled ahead
+def test_prepared_batch_gives_the_cores_poses(engine):
+    """Engine.prepare (assembly thread) + run_batch equals the inference core's own run, mixed batch."""
+    crops = engine.warmup_inputs(3)
+    jobs = [CropJob(crop=c.crop, obj_idx=c.obj_idx, box=c.box, K=c.K, n_iter=engine.n_refiners - i % 2,
+                    init_R=c.init_R if i != 1 else np.eye(3), init_t=c.init_t if i != 1 else np.array([0, 0, 600.0]),
+                    keypoints=i == 2)
+            for i, c in enumerate(crops)]
+    ref, _ = engine.core.run(jobs)
+    prepared = engine.prepare(jobs)
+    assert prepared.tensors is not None and len(prepared) == 3
+    got, _ = engine.run_batch(prepared)
+    for a, b in zip(ref, got):
+        np.testing.assert_array_equal(a.R, b.R)
+        np.testing.assert_array_equal(a.t, b.t)
+        assert (a.kp2d is None) == (b.kp2d is None)
