@@ -233,12 +233,22 @@ class InferenceCore:
         """Run the model on one batch of crops (see the module docstring for mixed batches)."""
         t0 = time.monotonic()
         dev = self.device
-        B = len(crops)
         with torch.inference_mode():
             images = self.pack([c.crop for c in crops])
             obj_idx = torch.tensor([int(c.obj_idx) for c in crops], dtype=torch.long, device=dev)
             box = self._tensor([c.box for c in crops])
             K = self._tensor([c.K for c in crops])
+        return self.run_packed(crops, images, obj_idx, box, K, t0)
+
+    def run_packed(self, crops: Sequence[CropInput], images: torch.Tensor, obj_idx: torch.Tensor, box: torch.Tensor,
+                   K: torch.Tensor, t0: float | None = None) -> tuple[list[CropOutput], BatchTiming]:
+        """:meth:`run` after its packing step: ``images`` [B,3,s,s] on the device (as :meth:`pack` makes
+        them), ``obj_idx`` [B] long, ``box`` [B,3], ``K`` [B,3,3]; ``crops`` give the per-crop iteration
+        counts, initial poses and keypoint flags. ``t0``: start of the batch's timing (default now)."""
+        t0 = time.monotonic() if t0 is None else t0
+        dev = self.device
+        B = len(crops)
+        with torch.inference_mode():
             feats = self.encode(images)
             self.sync()
             t1 = time.monotonic()

@@ -23,7 +23,6 @@ from crt6d.model.inference import (  # noqa: F401  (resolve_* re-exported for ca
     CropInput,
     CropOutput,
     InferenceCore,
-    _index_batch,
     resolve_device,
     resolve_precision,
 )
@@ -153,44 +152,15 @@ class Engine:
         return results, timing
 
     def _run_prepared(self, batch: "PreparedBatch") -> tuple[list[CropOutput], BatchTiming]:
-        """:meth:`InferenceCore.run` after its packing step (the same operations, in the same order)."""
-        core, dev, crops = self.core, self.device, list(batch)
-        t0 = time.monotonic()
-        B = len(crops)
+        """:meth:`InferenceCore.run_packed` on the tensors that :meth:`prepare` assembled."""
+        dev = self.device
         with torch.inference_mode():
             if batch.event is not None:
                 torch.cuda.current_stream(dev).wait_event(batch.event)
-            images, obj_idx, box, K = batch.tensors
             if dev.type == "cuda":  # the tensors came from another stream: keep them alive for this one
                 for t in batch.tensors:
                     t.record_stream(torch.cuda.current_stream(dev))
-            feats = core.encode(images)
-            core.sync()
-            t1 = time.monotonic()
-            refine = np.array([c.init_R is not None for c in crops])
-            outs: list[CropOutput | None] = [None] * B
-            for mode in (False, True):
-                idx = np.flatnonzero(refine == mode)
-                if len(idx) == 0:
-                    continue
-                sel = None if len(idx) == B else torch.from_numpy(idx).to(dev)
-                take = (lambda x: x) if sel is None else (lambda x, sel=sel: _index_batch(x, sel, B))
-                init_R = init_t = None
-                if mode:
-                    init_R = core._tensor([crops[i].init_R for i in idx])
-                    init_t = core._tensor([crops[i].init_t for i in idx])
-                n_iter = max(int(crops[i].n_iter) for i in idx)
-                out = core.decode(take(feats), take(obj_idx), take(box), take(K), init_R, init_t, n_iter)
-                R = out.R.float().cpu().numpy().astype(np.float64)
-                t = out.t.float().cpu().numpy().astype(np.float64)
-                want_kp = any(crops[i].keypoints for i in idx) and out.kp2d is not None
-                kp = out.kp2d.float().cpu().numpy() if want_kp else None
-                for row, i in enumerate(idx):
-                    T = int(crops[i].n_iter) + 1
-                    outs[i] = CropOutput(R[row, :T], t[row, :T],
-                                         kp[row, :T] if (kp is not None and crops[i].keypoints) else None)
-            t2 = time.monotonic()
-        return outs, BatchTiming(backbone_s=t1 - t0, refiners_s=t2 - t1, total_s=time.monotonic() - t0)
+        return self.core.run_packed(list(batch), *batch.tensors)
 
 
 class PreparedBatch(list):
