@@ -9,7 +9,6 @@ a bad frame yields a :class:`StreamResult` carrying its error and the stream goe
 from __future__ import annotations
 
 import asyncio
-import collections
 import threading
 import time
 from dataclasses import dataclass
@@ -51,6 +50,8 @@ class StreamResult:
     response: EstimateResponse | None
     error: StatusError | None
     latency_ms: float
+    # stream mode "latest": earlier frames the server skipped (unanswered) because this one was newer
+    dropped_frame_ids: tuple[int, ...] = ()
 
     @property
     def ok(self) -> bool:
@@ -148,10 +149,44 @@ def stream_result_from_proto(msg: pb.StreamEstimateResponse, latency_ms: float) 
             e.code or "UNKNOWN", e.message, http_status=e.http_status, field=e.field, reason=e.reason,
             retry_after_s=e.retry_after_s,
         )  # fmt: skip
-        return StreamResult(msg.frame_id, msg.request_id, None, err, latency_ms)
+        return StreamResult(msg.frame_id, msg.request_id, None, err, latency_ms, tuple(msg.dropped_frame_ids))
     return StreamResult(
-        msg.frame_id, msg.request_id, response_from_proto(msg.response, latency_ms), None, latency_ms
+        msg.frame_id, msg.request_id, response_from_proto(msg.response, latency_ms), None, latency_ms,
+        tuple(msg.dropped_frame_ids),
     )
+
+
+STREAM_MODES = ("in_order", "latest")
+STREAM_MODE_KEY = "crt6d-stream-mode"  # call metadata read by the server
+
+
+class _SendTimes:
+    """Send time per frame id (thread-safe); a result (and the frames it reports dropped) takes theirs out,
+    so nothing accumulates over a long stream and latency is per frame whatever the mode."""
+
+    def __init__(self) -> None:
+        self._t: dict[int, float] = {}
+        self._lock = threading.Lock()
+
+    def sent(self, frame_id: int) -> None:
+        with self._lock:
+            self._t[frame_id] = time.perf_counter()
+
+    def latency_ms(self, msg: pb.StreamEstimateResponse) -> float:
+        now = time.perf_counter()
+        with self._lock:
+            for f in msg.dropped_frame_ids:
+                self._t.pop(f, None)
+            t0 = self._t.pop(msg.frame_id, now)
+        return (now - t0) * 1000.0
+
+
+def _stream_metadata(metadata: tuple, mode: str | None) -> tuple:
+    if mode is None:
+        return metadata
+    if mode not in STREAM_MODES:
+        raise ValueError(f"stream mode must be one of {STREAM_MODES}, not {mode!r}")
+    return tuple(m for m in metadata if m[0] != STREAM_MODE_KEY) + ((STREAM_MODE_KEY, mode),)
 
 
 # ------------------------------------------------------------------------------------------- plumbing
@@ -296,29 +331,28 @@ class GrpcClient(_GrpcBase):
             return False
 
     def stream(
-        self, requests: Iterable[EstimateRequest], *, timeout: float | None = None
+        self, requests: Iterable[EstimateRequest], *, timeout: float | None = None, mode: str | None = None
     ) -> Iterator[StreamResult]:
         """``StreamEstimate``: send ``requests`` in order, yield results in order. ``timeout`` bounds
-        the whole stream (default: none). Frames without a ``frame_id`` are numbered 1, 2, ... ."""
-        sent: collections.deque[float] = collections.deque()
-        lock = threading.Lock()
+        the whole stream (default: none). Frames without a ``frame_id`` are numbered 1, 2, ... .
+        ``mode``: "in_order" (every frame answered) or "latest" (live cameras: while the server is behind,
+        only the newest frame is answered and each result lists the frames skipped before it in
+        ``dropped_frame_ids``); None = the server's ``--stream-mode``."""
+        times = _SendTimes()
+        metadata = _stream_metadata(self.metadata, mode)
 
         def messages() -> Iterator[pb.EstimateRequest]:
             for i, req in enumerate(requests, start=1):
                 msg = request_to_proto(req)
                 if not msg.frame_id:
                     msg.frame_id = i
-                with lock:
-                    sent.append(time.perf_counter())
+                times.sent(msg.frame_id)
                 yield msg
 
-        call = self._stub.StreamEstimate(messages(), timeout=timeout, metadata=self.metadata)
+        call = self._stub.StreamEstimate(messages(), timeout=timeout, metadata=metadata)
         try:
             for out in call:
-                now = time.perf_counter()
-                with lock:
-                    t0 = sent.popleft() if sent else now
-                yield stream_result_from_proto(out, (now - t0) * 1000.0)
+                yield stream_result_from_proto(out, times.latency_ms(out))
         except grpc.RpcError as e:
             raise convert_rpc_error(e) from None
         finally:
@@ -400,11 +434,13 @@ class AsyncGrpcClient(_GrpcBase):
         requests: Iterable[EstimateRequest] | AsyncIterable[EstimateRequest],
         *,
         timeout: float | None = None,
+        mode: str | None = None,
     ) -> AsyncIterator[StreamResult]:
         """``StreamEstimate`` over grpc.aio: a writer task sends frames in order while results are
-        read in order. Frames without a ``frame_id`` are numbered 1, 2, ... ."""
-        call = self._stub.StreamEstimate(timeout=timeout, metadata=self.metadata)
-        sent: collections.deque[float] = collections.deque()
+        read in order. Frames without a ``frame_id`` are numbered 1, 2, ... . ``mode`` as in
+        :meth:`GrpcClient.stream`."""
+        call = self._stub.StreamEstimate(timeout=timeout, metadata=_stream_metadata(self.metadata, mode))
+        times = _SendTimes()
 
         async def writer() -> None:
             i = 0
@@ -421,7 +457,7 @@ class AsyncGrpcClient(_GrpcBase):
                 msg = request_to_proto(req)
                 if not msg.frame_id:
                     msg.frame_id = i
-                sent.append(time.perf_counter())
+                times.sent(msg.frame_id)
                 await call.write(msg)
             await call.done_writing()
 
@@ -434,9 +470,7 @@ class AsyncGrpcClient(_GrpcBase):
                     raise convert_rpc_error(e) from None
                 if out is grpc.aio.EOF:
                     break
-                now = time.perf_counter()
-                t0 = sent.popleft() if sent else now
-                yield stream_result_from_proto(out, (now - t0) * 1000.0)
+                yield stream_result_from_proto(out, times.latency_ms(out))
             try:
                 await task  # surface errors of the request iterator
             except grpc.RpcError as e:

@@ -3,13 +3,14 @@
 ::
 
     crt6d stream --server localhost:50051 --frames DIR|VIDEO --camera K.json \\
-                 --detections D.json|DIR [--out DIR] [--fps N]
+                 --detections D.json|DIR [--out DIR] [--fps N] [--mode in_order|latest]
 
 Frames are sent in order (files of DIR sorted by name; or every frame of a video file) and results come
 back in order; each frame's latency (send -> result) is printed, overlays are written to ``--out``,
 and the run ends with frames/s and p50 / p99 latency. ``--fps`` paces sending like a camera would (default:
 as fast as the server's stream window allows). A frame the server rejects is reported and the stream
-goes on. Image files are sent as they are; video frames are encoded as ``--encoding`` (jpg by default).
+goes on. ``--mode latest`` (live cameras) lets the server skip stale frames while it is behind: they are
+listed as dropped and the newest frame is answered. Image files are sent as they are; video frames are encoded as ``--encoding`` (jpg by default).
 """
 
 from __future__ import annotations
@@ -97,6 +98,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trace", action="store_true", help="ask for every iteration's pose and draw it")
     p.add_argument("--encoding", choices=("jpg", "png", "raw"), default="jpg", help="video frames: how to send")
     p.add_argument("--limit", type=int, help="stop after this many frames")
+    p.add_argument("--mode", choices=("in_order", "latest"),
+                   help="in_order: every frame answered, in order; latest (live cameras): while the server is "
+                        "behind, only the newest frame is answered and the skipped ones are reported "
+                        "(default: the server's --stream-mode)")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no per-frame lines")
     add_connection_args(p)
     return p
@@ -144,6 +149,7 @@ def main(argv: Sequence[str] | None = None, stdout: TextIO | None = None) -> int
     kw = client_kwargs(args)
     latencies: list[float] = []
     errors = 0
+    dropped = 0
     objects: dict = {}
     t_start = time.perf_counter()
     try:
@@ -154,10 +160,16 @@ def main(argv: Sequence[str] | None = None, stdout: TextIO | None = None) -> int
                 except CRT6DError as e:
                     print(f"crt6d stream: could not list objects ({e}); overlays without 3D boxes", file=sys.stderr)
             t_start = time.perf_counter()
-            for res in client.stream(requests(), timeout=None):
+            for res in client.stream(requests(), timeout=None, mode=args.mode):
                 fr = frames.pop(res.frame_id, None)
                 camera = cameras.pop(res.frame_id, None)
                 name = fr.stem if fr else res.request_id
+                for f in res.dropped_frame_ids:  # skipped by the server (--mode latest): never answered
+                    skipped = frames.pop(f, None)
+                    cameras.pop(f, None)
+                    dropped += 1
+                    if not args.quiet:
+                        print(f"frame {f:>6} {skipped.stem if skipped else '':<20} dropped (stale)", file=stdout)
                 if res.error is not None:
                     errors += 1
                     print(f"frame {res.frame_id:>6} {name:<20} ERROR {res.error.code}: {res.error.message}",
@@ -175,9 +187,9 @@ def main(argv: Sequence[str] | None = None, stdout: TextIO | None = None) -> int
                     _write_overlay(out_dir / f"{name}.png", fr, resp, camera, objects, args.trace)
     except CRT6DError as e:
         print(f"crt6d stream: {type(e).__name__}: {e}", file=sys.stderr)
-        _summary(stdout, latencies, errors, time.perf_counter() - t_start)
+        _summary(stdout, latencies, errors, time.perf_counter() - t_start, dropped)
         return 1
-    _summary(stdout, latencies, errors, time.perf_counter() - t_start)
+    _summary(stdout, latencies, errors, time.perf_counter() - t_start, dropped)
     return 0 if latencies or not errors else 1
 
 
@@ -195,11 +207,12 @@ def _write_overlay(path: Path, fr: Frame, resp, camera, objects, trace: bool) ->
     cv2.imwrite(str(path), draw_response(bgr, resp, camera, objects, trace=trace))
 
 
-def _summary(stdout: TextIO, latencies: list[float], errors: int, elapsed: float) -> None:
+def _summary(stdout: TextIO, latencies: list[float], errors: int, elapsed: float, dropped: int = 0) -> None:
     n = len(latencies) + errors
     fps = n / elapsed if elapsed > 0 else float("nan")
+    skipped = f", {dropped} dropped as stale" if dropped else ""
     print(
-        f"\n{n} frames ({errors} errors) in {elapsed:.2f} s: {fps:.1f} frames/s; latency "
+        f"\n{n} frames answered ({errors} errors{skipped}) in {elapsed:.2f} s: {fps:.1f} frames/s; latency "
         f"p50 {percentile(latencies, 50):.1f} ms, p99 {percentile(latencies, 99):.1f} ms, "
         f"max {max(latencies) if latencies else float('nan'):.1f} ms",
         file=stdout,

@@ -99,9 +99,18 @@ def crop_detections(image: np.ndarray, bboxes, s: int, scale: float = BOX_SCALE)
 
 
 def pack_images(crops, device: torch.device | str = "cpu", channels_last: bool = True) -> torch.Tensor:
-    """[B,s,s,3] uint8 RGB (array or list) -> [B,3,s,s] float32 in [0,1] on ``device``."""
-    x = torch.from_numpy(np.ascontiguousarray(np.stack(list(crops)) if not isinstance(crops, np.ndarray) else crops))
-    x = x.to(device).permute(0, 3, 1, 2).float().div_(255.0)
+    """[B,s,s,3] uint8 RGB (array or list) -> [B,3,s,s] float32 in [0,1] on ``device``.
+
+    For the CPU the conversion is numpy's (single-threaded, so a batch assembly thread starts no OpenMP
+    team: crt6d.service.model_thread); NHWC memory viewed as NCHW is already channels_last."""
+    arr = np.ascontiguousarray(np.stack(list(crops)) if not isinstance(crops, np.ndarray) else crops)
+    if torch.device(device).type == "cpu":
+        x = np.divide(arr, np.float32(255.0), dtype=np.float32)
+        if not channels_last:
+            x = np.ascontiguousarray(x.transpose(0, 3, 1, 2))
+            return torch.from_numpy(x)
+        return torch.from_numpy(x).permute(0, 3, 1, 2)
+    x = torch.from_numpy(arr).to(device).permute(0, 3, 1, 2).float().div_(255.0)
     return x.contiguous(memory_format=torch.channels_last) if channels_last else x.contiguous()
 
 

@@ -5,8 +5,9 @@ with dynamic batching on and off (max batch 1), beside the offline model's crops
     python scripts/bench_serve.py --checkpoint m.safetensors --duration 10 --concurrency 1 4 16 64
 
 The server is a real ``crt6d serve`` subprocess (so client and server do not share a GIL); clients are
-asyncio (httpx / grpc.aio) in this process, sending the bundled sample image with ``--detections`` boxes
-per request (request bodies are built once). The offline column times ``Engine.run_batch`` (crop tensors
+asyncio in this process (REST: a lean keep-alive HTTP/1.1 client, gRPC: grpc.aio), sending the bundled
+sample image with ``--detections`` boxes per request (request bodies are built once); the "generator CPU"
+column is what this process used (the generator shares the machine with the server). The offline column times ``Engine.run_batch`` (crop tensors
 in, poses out; no image decoding or cropping) in this process, with the server stopped. Prints a markdown
 table, then the overload row (``--overload-clients`` REST clients that retry at once on 429: goodput) and
 the stream row (one gRPC stream of ``--stream-frames`` frames: frames/s, latency, the server's RSS at the
@@ -19,6 +20,7 @@ import argparse
 import asyncio
 import base64
 import json
+import os
 import platform
 import signal
 import socket
@@ -69,6 +71,59 @@ def _grpc_request(png: bytes, meta: dict):
     return msg
 
 
+class _RawHTTP:
+    """A lean HTTP/1.1 keep-alive client for the load generator: one connection, a request built once,
+    the response's status line and Content-Length read by hand. It shares the 2 cores with the server, and
+    httpx spent about 7 ms of CPU per request of this size (0.6 cores in the overload row); this client
+    spends a fraction of that, so the rows measure the server, not the generator."""
+
+    def __init__(self, host: str, port: int, path: str, body: bytes, content_type: str = "application/json"):
+        self.addr = (host, port)
+        self.request = (f"POST {path} HTTP/1.1\r\nHost: {host}:{port}\r\nContent-Type: {content_type}\r\n"
+                        f"Content-Length: {len(body)}\r\n\r\n").encode() + body
+        self.reader: asyncio.StreamReader | None = None
+        self.writer: asyncio.StreamWriter | None = None
+
+    async def post(self) -> int:
+        """Send the request, read the whole response; its status code (0: the connection failed)."""
+        for attempt in range(2):
+            try:
+                if self.writer is None:
+                    self.reader, self.writer = await asyncio.open_connection(*self.addr)
+                self.writer.write(self.request)
+                await self.writer.drain()
+                head = await self.reader.readuntil(b"\r\n\r\n")
+                lines = head.decode("latin-1").split("\r\n")
+                status = int(lines[0].split(" ", 2)[1])
+                fields = {k.strip().lower(): v.strip() for k, _, v in (ln.partition(":") for ln in lines[1:] if ln)}
+                await self.reader.readexactly(int(fields.get("content-length", "0")))
+                if fields.get("connection", "").lower() == "close":
+                    await self.close()
+                return status
+            except (OSError, asyncio.IncompleteReadError, ValueError, IndexError):
+                await self.close()
+        return 0
+
+    async def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            try:
+                await self.writer.wait_closed()
+            except OSError:
+                pass
+        self.reader = self.writer = None
+
+
+def _host_port(url: str) -> tuple[str, int]:
+    host, port = url.split("//", 1)[1].rsplit(":", 1)
+    return host, int(port)
+
+
+def _cpu_s() -> float:
+    t = os.times()
+    return t.user + t.system
+
+
 async def _cell(transport: str, http_url: str, grpc_target: str, png: bytes, meta: dict, clients: int,
                 duration: float) -> dict:
     import grpc
@@ -85,10 +140,16 @@ async def _cell(transport: str, http_url: str, grpc_target: str, png: bytes, met
             grpc.aio.insecure_channel(grpc_target) as ch:
         stub = pose_service_pb2_grpc.PoseEstimatorStub(ch)
 
+        raw = [_RawHTTP(*_host_port(http_url), "/v1/estimate", body) for _ in range(clients)]
+        free = list(raw)
+
         async def once() -> bool:
             if transport == "rest":
-                r = await http.post("/v1/estimate", content=body, headers={"content-type": "application/json"})
-                return r.status_code == 200
+                conn = free.pop()
+                try:
+                    return await conn.post() == 200
+                finally:
+                    free.append(conn)
             try:
                 await stub.Estimate(msg, timeout=60)
                 return True
@@ -107,10 +168,13 @@ async def _cell(transport: str, http_url: str, grpc_target: str, png: bytes, met
         warm = time.monotonic() + min(1.0, duration / 3)
         await asyncio.gather(*[worker(warm, False) for _ in range(clients)])
         before = _model_stats((await http.get("/metrics")).text)
-        t0 = time.monotonic()
+        t0, c0 = time.monotonic(), _cpu_s()
         await asyncio.gather(*[worker(t0 + duration, True) for _ in range(clients)])
         elapsed = time.monotonic() - t0
+        client_cpu = (_cpu_s() - c0) / elapsed
         after = _model_stats((await http.get("/metrics")).text)
+        for conn in raw:
+            await conn.close()
     n = len(lat)
     return {
         "requests_per_s": n / elapsed,
@@ -120,6 +184,7 @@ async def _cell(transport: str, http_url: str, grpc_target: str, png: bytes, met
         "errors": errors,
         "model_busy": (after[0] - before[0]) / elapsed,  # share of wall time inside encode + decode
         "mean_batch": (after[2] - before[2]) / max(after[1] - before[1], 1),
+        "client_cpu_cores": client_cpu,
     }
 
 
@@ -130,29 +195,33 @@ async def _overload(http_url: str, png: bytes, meta: dict, clients: int, duratio
     body = json.dumps({**meta, "image": base64.b64encode(png).decode()}).encode()
     ok = rejected = failed = 0
     lat: list[float] = []
-    async with httpx.AsyncClient(base_url=http_url, timeout=60,
-                                 limits=httpx.Limits(max_connections=clients + 4)) as http:
-        async def worker(stop_at: float) -> None:
-            nonlocal ok, rejected, failed
+    before = _model_stats(httpx.get(f"{http_url}/metrics", timeout=30).text)
+
+    async def worker(stop_at: float) -> None:
+        nonlocal ok, rejected, failed
+        conn = _RawHTTP(*_host_port(http_url), "/v1/estimate", body)
+        try:
             while time.monotonic() < stop_at:
                 t0 = time.perf_counter()
-                try:
-                    r = await http.post("/v1/estimate", content=body, headers={"content-type": "application/json"})
-                except httpx.HTTPError:
-                    failed += 1
-                    continue
-                if r.status_code == 200:
+                status = await conn.post()
+                if status == 200:
                     ok += 1
                     lat.append(time.perf_counter() - t0)
-                elif r.status_code == 429:
+                elif status == 429:
                     rejected += 1  # and retry at once
                 else:
                     failed += 1
+        finally:
+            await conn.close()
 
-        t0 = time.monotonic()
-        await asyncio.gather(*[worker(t0 + duration) for _ in range(clients)])
-        elapsed = time.monotonic() - t0
+    t0, c0 = time.monotonic(), _cpu_s()
+    await asyncio.gather(*[worker(t0 + duration) for _ in range(clients)])
+    elapsed = time.monotonic() - t0
+    client_cpu = (_cpu_s() - c0) / elapsed
+    after = _model_stats(httpx.get(f"{http_url}/metrics", timeout=30).text)
     return {"clients": clients, "goodput_crops_per_s": ok * len(meta["detections"]) / elapsed,
+            "client_cpu_cores": client_cpu, "model_busy": (after[0] - before[0]) / elapsed,
+            "mean_batch": (after[2] - before[2]) / max(after[1] - before[1], 1),
             "answered_per_s": ok / elapsed, "rejected_per_s": rejected / elapsed, "failed": failed,
             "p50_ms": float(np.percentile(lat, 50) * 1e3) if lat else float("nan"),
             "p99_ms": float(np.percentile(lat, 99) * 1e3) if lat else float("nan")}
@@ -329,25 +398,24 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             _stop(proc)
 
-    import os
-
     print(f"\nmachine: {platform.machine()}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, "
           f"torch threads {args.threads}; "
           f"{args.detections} crops/request; {args.duration:g} s per cell; checkpoint {Path(ckpt).name}\n")
     print("| transport | batching | clients | req/s | crops/s | p50 ms | p99 ms | errors | mean batch | model busy "
-          "| offline crops/s (batch) | served / offline |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+          "| generator CPU | offline crops/s (batch) | served / offline |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         print(f"| {r['transport']} | {r['batching']} (max {r['max_batch']}) | {r['clients']} | {r['requests_per_s']:.1f} | "
               f"{r['crops_per_s']:.1f} | {r['p50_ms']:.1f} | {r['p99_ms']:.1f} | {r['errors']} | "
-              f"{r['mean_batch']:.1f} | {100 * r['model_busy']:.0f}% | "
+              f"{r['mean_batch']:.1f} | {100 * r['model_busy']:.0f}% | {r['client_cpu_cores']:.2f} cores | "
               f"{r['offline_crops_per_s']:.1f} ({r['max_batch']}) | {100 * r['crops_per_s'] / r['offline_crops_per_s']:.0f}% |")
     if "overload" in extra:
         o = extra["overload"]
         print(f"\noverload (REST, {o['clients']} clients retrying at once on 429, --max-queue {args.overload_queue}): "
               f"goodput {o['goodput_crops_per_s']:.1f} crops/s, {o['answered_per_s']:.1f} answered/s, "
               f"{o['rejected_per_s']:.1f} rejected/s, p50 {o['p50_ms']:.1f} ms, p99 {o['p99_ms']:.1f} ms, "
-              f"{o['failed']} failed")
+              f"{o['failed']} failed; mean batch {o['mean_batch']:.1f}, model busy {100 * o['model_busy']:.0f}%, "
+              f"generator CPU {o['client_cpu_cores']:.2f} cores")
     if "stream" in extra:
         st = extra["stream"]
         print(f"\nstream (gRPC, {st['frames']} frames in order): {st['frames_per_s']:.1f} frames/s, "

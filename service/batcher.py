@@ -17,7 +17,8 @@ Two threads do the work, so the model never waits for the host:
    accumulate while the model runs), pops up to ``max_batch_size`` crops, drops - before any compute -
    abandoned crops and crops past their deadline, and runs ``prepare(jobs)`` (stack the crops, copy them
    to the device) while the model thread computes the previous batch;
-2. the *model* thread, which alone runs the model, takes the prepared batch (a hand-over slot of one),
+2. the *model* thread (the server's :class:`~crt6d.service.model_thread.ModelThread`, which also loaded
+   the model), which alone runs the model, takes the prepared batch (a hand-over slot of one),
    runs ``compute(prepared)`` and resolves each crop's asyncio future back on its event loop with
    ``loop.call_soon_threadsafe`` (one callback per batch).
 
@@ -32,16 +33,20 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import concurrent.futures
 import logging
 import math
 import threading
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from crt6d.service.errors import DeadlineExceeded, InternalError, QueueFull
 from crt6d.service.metrics import ServiceMetrics
 from crt6d.service.schemas import CropJob, CropResult
+
+if TYPE_CHECKING:
+    from crt6d.service.model_thread import ModelThread
 
 log = logging.getLogger(__name__)
 
@@ -86,6 +91,7 @@ class Batcher:
         compute: Compute | None = None,
         metrics: ServiceMetrics | None = None,
         thread_name: str = "crt6d-model",
+        model_thread: "ModelThread | None" = None,
     ) -> None:
         if max_batch_size < 1 or max_queue < max_batch_size or max_delay_s < 0:
             raise ValueError("need max_batch_size >= 1, max_queue >= max_batch_size, max_delay_s >= 0")
@@ -109,15 +115,20 @@ class Batcher:
         self._stopping = False
         self._assembly_done = False
         self._crops_per_s = 0.0  # EWMA of model throughput, for Retry-After
-        self._threads = [
-            threading.Thread(target=self._assembler, name=f"{thread_name}-assembly", daemon=True),
-            threading.Thread(target=self._model_worker, name=thread_name, daemon=True),
-        ]
+        # the model loop runs on ``model_thread`` when given (the thread that loaded the model: see
+        # crt6d.service.model_thread), else on a thread of its own
+        self._model_thread = model_thread
+        self._model_done: Any = None  # its Future while it runs on model_thread
+        self._threads = [threading.Thread(target=self._assembler, name=f"{thread_name}-assembly", daemon=True)]
+        if model_thread is None:
+            self._threads.append(threading.Thread(target=self._model_worker, name=thread_name, daemon=True))
 
     # ------------------------------------------------------------------------------------- event-loop side
     def start(self) -> None:
         for t in self._threads:
             t.start()
+        if self._model_thread is not None:
+            self._model_done = self._model_thread.submit(self._model_worker)
 
     @property
     def depth(self) -> int:
@@ -222,6 +233,11 @@ class Batcher:
         for t in self._threads:
             if t.is_alive():
                 t.join(None if end is None else max(0.0, end - time.monotonic()))
+        if self._model_done is not None:
+            try:
+                self._model_done.result(None if end is None else max(0.0, end - time.monotonic()))
+            except concurrent.futures.TimeoutError:
+                log.warning("model thread still busy after stop(%s)", timeout)
 
     # ------------------------------------------------------------------------------------ assembly thread
     def _pop_dead_head(self) -> None:

@@ -49,6 +49,7 @@ from crt6d.service.errors import (
     new_request_id,
 )
 from crt6d.service.metrics import ServiceMetrics
+from crt6d.service.model_thread import ModelThread
 from crt6d.service.schemas import (
     CameraInput,
     CropJob,
@@ -188,7 +189,16 @@ class _Parsed:
 
 # -------------------------------------------------------------------------------------------------- service
 class PoseService:
-    def __init__(self, engine: Engine, config: ServiceConfig, *, metrics: ServiceMetrics | None = None) -> None:
+    def __init__(
+        self,
+        engine: Engine,
+        config: ServiceConfig,
+        *,
+        metrics: ServiceMetrics | None = None,
+        model_thread: ModelThread | None = None,
+    ) -> None:
+        """``model_thread``: the thread that loaded ``engine``; batches run on it (see
+        :mod:`crt6d.service.model_thread`). None: the batcher starts a model thread of its own."""
         self.engine = engine
         self.config = config
         self.metrics = metrics if metrics is not None else ServiceMetrics()
@@ -202,6 +212,7 @@ class PoseService:
             max_delay_s=config.max_delay_ms / 1000.0,
             max_queue=config.max_queue,
             metrics=self.metrics,
+            model_thread=model_thread,
         )
         self._pool = ThreadPoolExecutor(config.decode_workers, thread_name_prefix="crt6d-decode")
         self._decoding = 0  # requests waiting for or in the decode pool (bounded by max_decode_queue)

@@ -87,6 +87,7 @@ class Runner:
         self._uvicorn = None
         self._http_task: asyncio.Task | None = None
         self._grpc = None
+        self._model_thread = None
 
     async def start(self) -> None:
         import uvicorn
@@ -94,21 +95,21 @@ class Runner:
         from crt6d.service.core import PoseService
         from crt6d.service.engine import load_engine
         from crt6d.service.grpc_server import build_grpc_server
+        from crt6d.service.model_thread import ModelThread, set_torch_threads
         from crt6d.service.rest import create_app
         from crt6d.service.security import TokenAuth
 
         cfg = self.config
         auth = TokenAuth.from_config(cfg)
-        if cfg.torch_threads:
-            import torch
-
-            torch.set_num_threads(cfg.torch_threads)
+        # torch's parallel work (threads setting, loading, warm-up, batches) stays on one thread
+        self._model_thread = ModelThread()
+        await self._model_thread.call(set_torch_threads, cfg.torch_threads)
         if self.engine is None:
-            self.engine = await asyncio.to_thread(
+            self.engine = await self._model_thread.call(
                 load_engine, cfg.checkpoint, device=cfg.device, precision=cfg.precision,
                 channels_last=cfg.channels_last,
             )
-        self.service = PoseService(self.engine, cfg)
+        self.service = PoseService(self.engine, cfg, model_thread=self._model_thread)
         self._grpc = build_grpc_server(self.service, host=cfg.host, port=cfg.grpc_port, auth=auth)
         await self._grpc.start()
         self.grpc_port = self._grpc.port
@@ -168,6 +169,8 @@ class Runner:
                 self._uvicorn.force_exit = True
         if self.service is not None:
             await self.service.close()
+        if self._model_thread is not None:
+            self._model_thread.shutdown(wait=False)
 
 
 async def serve(config: ServiceConfig) -> int:

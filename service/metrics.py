@@ -13,7 +13,8 @@ crt6d_stage_duration_seconds           histogram  stage: decode (image decode + 
                                                   refiners (model.decode: coarse head + cascade, per
                                                   batch), total (per request)
 crt6d_batch_size                       histogram  crops per model call
-crt6d_queue_depth                      gauge      crops waiting in the batcher
+crt6d_queue_depth                      gauge      queue slots in use: crops of admitted requests (reserved
+                                                  before their image is decoded) plus queued crops
 crt6d_inflight_requests                gauge      requests being served
 crt6d_crops_total                      counter    crops run through the model
 crt6d_rejected_requests_total          counter    reason (queue_full, deadline_exceeded, draining, ...)
@@ -58,7 +59,11 @@ class ServiceMetrics:
         self.batch_size = Histogram(
             "crt6d_batch_size", "Crops per model call.", buckets=BATCH_BUCKETS, registry=r
         )
-        self.queue_depth = Gauge("crt6d_queue_depth", "Crops waiting in the batcher.", registry=r)
+        self.queue_depth = Gauge(
+            "crt6d_queue_depth",
+            "Queue slots in use: crops of admitted requests, reserved before decoding, plus crops waiting in the batcher.",
+            registry=r,
+        )
         self.inflight = Gauge("crt6d_inflight_requests", "Requests being served.", registry=r)
         self.crops = Counter("crt6d_crops", "Crops run through the model.", registry=r)
         self.rejected = Counter(

@@ -412,6 +412,7 @@ class GuardMiddleware:
                 if int(length) > limit:
                     raise PayloadTooLarge(f"request body of {int(length)} bytes exceeds the limit of {limit}", field="body")
             if estimate and scope.get("method") == "POST":
+                self.service.admit(1)  # a full queue answers here: before routing, reading or parsing
                 if self.active >= cfg.http_max_concurrent_requests:
                     raise QueueFull(
                         f"too many concurrent requests ({self.active} of {cfg.http_max_concurrent_requests})",
@@ -519,8 +520,7 @@ def create_app(service: PoseService, *, auth: TokenAuth | None = None) -> FastAP
         started = time.monotonic()
         rid = _request_id(request)
         try:
-            service.admit(1)  # a full queue answers before the body is read or parsed
-            req = await _read_request(request, service)
+            req = await _read_request(request, service)  # GuardMiddleware admitted it (queue not full)
         except ServiceError as exc:
             service.record(TRANSPORT, exc, started)
             return error_response(exc, rid)

@@ -68,6 +68,13 @@ class FakeServicer(pb_grpc.PoseEstimatorServicer):
         return _response(request)
 
     async def StreamEstimate(self, request_iterator, context):
+        if dict(context.invocation_metadata()).get("crt6d-stream-mode") == "latest":
+            # like the server when it is behind: odd frames are skipped and reported with the next one
+            async for msg in request_iterator:
+                if msg.frame_id % 2 == 0:
+                    yield pb.StreamEstimateResponse(frame_id=msg.frame_id, request_id=msg.request_id,
+                                                    response=_response(msg), dropped_frame_ids=[msg.frame_id - 1])
+            return
         async for msg in request_iterator:
             if any(d.obj_id == 99 for d in msg.detections):
                 yield pb.StreamEstimateResponse(
@@ -259,3 +266,24 @@ def test_targets_and_connect():
     c = connect("grpc://localhost:1")
     assert isinstance(c, GrpcClient)
     c.close()
+
+
+def test_stream_mode_latest_reports_dropped_frames(fake):
+    _, target = fake
+    reqs = [_req(1) for _ in range(6)]
+    with GrpcClient(target) as c:
+        out = list(c.stream(reqs, mode="latest"))
+        assert [r.frame_id for r in out] == [2, 4, 6]
+        assert [r.dropped_frame_ids for r in out] == [(1,), (3,), (5,)]
+        assert all(r.ok and r.latency_ms >= 0 for r in out)
+        in_order = list(c.stream(reqs[:3]))
+        assert [r.frame_id for r in in_order] == [1, 2, 3] and all(r.dropped_frame_ids == () for r in in_order)
+        with pytest.raises(ValueError, match="stream mode"):
+            list(c.stream(reqs, mode="newest"))
+
+    async def go():
+        async with AsyncGrpcClient(target) as ac:
+            return [x async for x in ac.stream(reqs, mode="latest")]
+
+    out = asyncio.run(go())
+    assert [r.frame_id for r in out] == [2, 4, 6] and [r.dropped_frame_ids for r in out] == [(1,), (3,), (5,)]

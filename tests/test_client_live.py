@@ -249,5 +249,5 @@ def test_stream_cli(live, tmp_path):
     lines = [ln for ln in text.splitlines() if ln.startswith("frame")]
     assert [int(ln.split()[1]) for ln in lines] == [1, 2, 3, 4, 5]
     assert "ERROR NOT_FOUND" in lines[2]
-    assert "5 frames (1 errors)" in text and "p50" in text and "p99" in text
+    assert "5 frames answered (1 errors)" in text and "p50" in text and "p99" in text
     assert sorted(p.name for p in out_dir.iterdir()) == ["000000.png", "000001.png", "000003.png", "000004.png"]

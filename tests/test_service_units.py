@@ -143,3 +143,44 @@ def test_batcher_queue_full_and_expired_dropped_before_compute():
         return rec.batches
 
     assert asyncio.run(run()) == [1, 1]  # the expired crop never reached the model
+
+
+def test_batches_run_on_the_model_thread_that_loaded_the_model():
+    """With a ModelThread the batcher's model loop runs on that one thread (the thread the server loads the
+    checkpoint on), and the thread is free again once the batcher stops."""
+    from crt6d.service.model_thread import ModelThread
+
+    mt = ModelThread()
+    loader = mt.submit(threading.get_ident).result(5)
+    seen: list[int] = []
+
+    def compute(jobs):
+        seen.append(threading.get_ident())
+        return _Recorder()(jobs)
+
+    async def run():
+        b = Batcher(compute, max_batch_size=2, max_delay_s=0.0, max_queue=8, model_thread=mt)
+        b.start()
+        for _ in range(3):
+            await asyncio.gather(*b.submit([_job(), _job()]))
+        b.stop(5)
+
+    asyncio.run(run())
+    assert seen and set(seen) == {loader}
+    assert mt.submit(threading.get_ident).result(5) == loader  # the loop ended: the thread takes calls again
+    mt.shutdown()
+
+
+def test_cpu_packing_is_numpy_and_equals_the_torch_conversion():
+    """The CPU packing (numpy, so the batch assembly thread starts no OpenMP team) gives bit-identical
+    tensors to torch's uint8 -> float / 255 conversion, in both memory formats."""
+    import torch
+
+    from crt6d.model.inference import pack_images
+
+    crops = np.random.default_rng(3).integers(0, 256, (3, 20, 20, 3), dtype=np.uint8)
+    ref = torch.from_numpy(crops).permute(0, 3, 1, 2).float().div_(255.0)
+    cl = pack_images(list(crops), "cpu", channels_last=True)
+    plain = pack_images(crops, "cpu", channels_last=False)
+    assert torch.equal(cl, ref) and torch.equal(plain, ref)
+    assert cl.is_contiguous(memory_format=torch.channels_last) and plain.is_contiguous()
