@@ -27,7 +27,7 @@ def _timeit(fn, sync, warmup: int, iters: int) -> float:
 
 
 def bench(preset: str = "cpu", batches=(1, 8, 32), device: str = "cpu", precisions=None, warmup: int = 2,
-          iters: int = 5, min_seconds: float = 0.0) -> list[dict]:
+          iters: int = 5, min_seconds: float = 0.0, compile: str = "off") -> list[dict]:
     import numpy as np
     import torch
 
@@ -44,7 +44,7 @@ def bench(preset: str = "cpu", batches=(1, 8, 32), device: str = "cpu", precisio
         precisions = ["fp32", "bf16"] if dev.type == "cpu" else ["fp32", "fp16", "bf16"]
     rows = []
     for prec in precisions:
-        core = InferenceCore(model, objects, dev, prec)  # the served path: channels_last, autocast
+        core = InferenceCore(model, objects, dev, prec, compile=compile)  # the served path: channels_last, autocast
         for B in batches:
             crops = core.dummy_inputs(B)
             for c in crops:  # coarse start for every crop, random pixels
@@ -65,7 +65,7 @@ def bench(preset: str = "cpu", batches=(1, 8, 32), device: str = "cpu", precisio
             refiner = [max(t_dec[k] - t_dec[k - 1], 0.0) for k in range(1, len(t_dec))]
             total = t_enc + t_dec[-1]
             rows.append({
-                "precision": prec, "batch": B, "crops_per_s": B / t_full, "ms_per_batch": 1e3 * t_full,
+                "precision": prec, "compile": compile, "batch": B, "crops_per_s": B / t_full, "ms_per_batch": 1e3 * t_full,
                 "backbone_share": t_enc / total, "coarse_share": t_dec[0] / total,
                 "refiner_shares": [r / total for r in refiner],
             })
@@ -94,6 +94,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--iters", type=int, default=5)
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch default)")
+    ap.add_argument("--compile", default="off", choices=("off", "default", "reduce-overhead", "max-autotune"),
+                    help="torch.compile the backbone (as crt6d serve --compile); the warm-up calls compile")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     import platform
@@ -105,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     from crt6d.model.inference import resolve_device
 
     device = resolve_device(args.device).type
-    rows = bench(args.preset, args.batch, device, args.precision, args.warmup, args.iters)
+    rows = bench(args.preset, args.batch, device, args.precision, args.warmup, args.iters, compile=args.compile)
     machine = torch.cuda.get_device_name(0) if device == "cuda" else f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads"
     if args.json:
         print(json.dumps({"preset": args.preset, "device": device, "machine": machine, "rows": rows}, indent=2))

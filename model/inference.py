@@ -152,7 +152,13 @@ class InferenceCore:
     """The model on its device with its input/output conversion, precision and warm-up."""
 
     def __init__(self, model: torch.nn.Module, objects, device: torch.device | str = "cpu",
-                 precision: str | torch.dtype | None = "auto", channels_last: bool = True) -> None:
+                 precision: str | torch.dtype | None = "auto", channels_last: bool = True,
+                 compile: str = "off") -> None:
+        """``compile``: "off", or a ``torch.compile`` mode ("default", "reduce-overhead" = CUDA graphs on
+        a GPU, "max-autotune") for the backbone; batches are then padded to the next power of two
+        (:func:`compiled_batch_size`), so a few static shapes cover every batch size."""
+        if compile not in COMPILE_MODES:
+            raise ValueError(f"compile must be one of {COMPILE_MODES}, not {compile!r}")
         self.device = torch.device(device)
         self.autocast_dtype = (resolve_precision(precision, self.device) if isinstance(precision, str)
                                else precision)
@@ -163,16 +169,18 @@ class InferenceCore:
         self.input_size = int(model.input_size)
         self.n_refiners = len(model.refiners)
         self._id_to_index = {int(o): i for i, o in enumerate(objects.obj_ids)}
+        self.compile = compile
+        self._encode = None if compile == "off" else compile_backbone(self.model.encode, compile)
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str = "auto", precision: str = "auto",
-                        channels_last: bool = True) -> tuple["InferenceCore", object]:
+                        channels_last: bool = True, compile: str = "off") -> tuple["InferenceCore", object]:
         """Load ``path``; returns (core, the :class:`crt6d.model.checkpoint.Loaded` record)."""
         from crt6d.model.checkpoint import load_checkpoint
 
         dev = resolve_device(device)
         loaded = load_checkpoint(path, device=str(dev))
-        return cls(loaded.model, loaded.objects, dev, precision, channels_last), loaded
+        return cls(loaded.model, loaded.objects, dev, precision, channels_last, compile), loaded
 
     @property
     def precision(self) -> str:
@@ -229,7 +237,24 @@ class InferenceCore:
 
     def encode(self, images: torch.Tensor):
         with torch.inference_mode(), self.autocast():
-            return self.model.encode(images)
+            if self._encode is None:
+                return self.model.encode(images)
+            B = images.shape[0]
+            P = compiled_batch_size(B)
+            if P > B:  # pad with copies of the last crop; their features are cut off below
+                images = torch.cat([images, images[-1:].expand(P - B, *images.shape[1:])])
+                if self.channels_last:
+                    images = images.contiguous(memory_format=torch.channels_last)
+            if self.compile == "reduce-overhead":  # CUDA graphs: outputs of the last replay are consumed
+                torch.compiler.cudagraph_mark_step_begin()
+            feats = self._encode(images)
+            return feats if P == B else _index_batch(feats, torch.arange(B, device=images.device), P)
+
+    def warm_batch_sizes(self, max_batch: int) -> list[int]:
+        """Batch sizes a warm-up should run: 1 and ``max_batch``, and with ``compile`` every padded size."""
+        if self._encode is None:
+            return sorted({1, int(max_batch)})
+        return sorted({compiled_batch_size(b) for b in range(1, int(max_batch) + 1)})
 
     def decode(self, feats, obj_idx, box, K, init_R=None, init_t=None, n_iter: int | None = None):
         with torch.inference_mode(), self.autocast():
@@ -291,6 +316,20 @@ class InferenceCore:
         """One image's detections in one batch: crops, model, trajectories."""
         crops = self.inputs(image, K, obj_ids, bboxes, n_iter, init_poses)
         return self.run(crops)[0] if crops else []
+
+
+COMPILE_MODES = ("off", "default", "reduce-overhead", "max-autotune")
+
+
+def compiled_batch_size(batch: int) -> int:
+    """The padded batch a compiled backbone runs for ``batch`` crops: the next power of two."""
+    return 1 << max(0, int(batch) - 1).bit_length()
+
+
+def compile_backbone(fn, mode: str, backend: str | None = None):
+    """``torch.compile`` of the backbone call with static shapes (``backend`` None = inductor)."""
+    kw = {"backend": backend} if backend else {"mode": mode}
+    return torch.compile(fn, dynamic=False, **kw)
 
 
 def _index_batch(tree, sel: torch.Tensor, batch: int):

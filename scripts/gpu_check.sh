@@ -45,6 +45,12 @@ for preset in $(printf '%s\n' "${PRESETS[@]}" | sort -u); do
   crt6d bench-model --device "$DEVICE" --preset "$preset" --precision "${PRECISIONS[@]}" --batch "${BATCHES[@]}" \
     --iters "$ITERS" --warmup "$WARM" --json > "$OUT_DIR/bench_model_$preset.json"
 done
+if [[ $DRY -eq 0 ]]; then  # the served preset with CUDA graphs (torch.compile reduce-overhead) on the backbone
+  echo "== bench-model --device cuda --preset $SERVED_PRESET --compile reduce-overhead" >&2
+  crt6d bench-model --device cuda --preset "$SERVED_PRESET" --precision bf16 --batch 1 16 --iters "$ITERS" \
+    --warmup "$WARM" --compile reduce-overhead --json > "$OUT_DIR/bench_model_${SERVED_PRESET}_graphs.json" \
+    || echo "gpu_check: the compiled run failed (see above); the report goes on without it" >&2
+fi
 echo "== bench_serve ${SERVE_ARGS[*]}" >&2
 "$PY" scripts/bench_serve.py "${SERVE_ARGS[@]}" --json "$OUT_DIR/bench_serve.json" > "$OUT_DIR/bench_serve.md"
 

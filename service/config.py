@@ -36,6 +36,11 @@ class ServiceConfig(BaseSettings):
         "auto", description="auto: bf16 on CPUs with AMX, bf16 (or fp16) on CUDA, else fp32"
     )
     channels_last: bool = Field(True, description="channels_last memory format for the model and its inputs")
+    compile: Literal["off", "default", "reduce-overhead", "max-autotune"] = Field(
+        "off",
+        description="torch.compile the backbone with this mode (reduce-overhead = CUDA graphs on a GPU); batches "
+        "are padded to a power of two and every padded size up to max_batch_size is compiled during warm-up",
+    )
     torch_threads: int | None = Field(None, ge=1, description="torch intra-op threads (None = torch default)")
     warmup: bool = Field(True, description="run warm-up batches through the batcher before turning ready")
 

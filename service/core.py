@@ -219,6 +219,7 @@ class PoseService:
         self._ready = False
         self._draining = False
         self._inflight = 0
+        self._crops_per_request = 1.0  # running mean of detections per request, for the early check
         self._idle: asyncio.Event | None = None
         self._listeners: list[Callable[[bool], None]] = []
         info = engine.info
@@ -272,9 +273,10 @@ class PoseService:
         self._notify()
 
     async def _warmup(self) -> None:
-        """The inference core's warm-up crops, through the batcher (batch sizes 1 and max_batch_size)."""
+        """The inference core's warm-up crops, through the batcher (batch sizes 1 and max_batch_size; with
+        ``compile``, every padded batch size)."""
         n = self.config.max_batch_size
-        for size in sorted({1, n}):
+        for size in self.engine.core.warm_batch_sizes(n):
             jobs = [
                 CropJob(crop=c.crop, obj_idx=c.obj_idx, box=c.box, K=c.K, n_iter=self.max_iterations,
                         init_R=c.init_R, init_t=c.init_t)
@@ -423,9 +425,13 @@ class PoseService:
             check_bbox_in_image(b, w, h, f"detections[{i}].bbox")
         return self.engine.make_crops(image, parsed.bboxes)
 
-    def admit(self, n: int = 1) -> None:
-        """Raise :class:`QueueFull` when ``n`` crops would not fit in the queue now (a cheap early check a
-        transport may run before it reads or parses a request)."""
+    def admit(self, n: int | None = None) -> None:
+        """Raise :class:`QueueFull` when ``n`` crops would not fit in the queue now: the cheap early check
+        a transport runs before it reads or parses a request. ``n`` None: as many crops as recent requests
+        brought on average (the body, not yet read, says how many), so that under overload a request is
+        refused before its body is read rather than after parsing it."""
+        if n is None:
+            n = max(1, int(self._crops_per_request + 0.5))
         if n > self.batcher.free:
             raise self.batcher.queue_full(n)
 
@@ -435,6 +441,7 @@ class PoseService:
         # admission before work: the crops' queue slots are held before the image is decoded, so a full
         # queue answers at once and decodes nothing; they go back when the request ends early
         n = len(parsed.obj_idx)
+        self._crops_per_request += 0.1 * (n - self._crops_per_request)
         reservation = self.batcher.reserve(n) if n else None
         try:
             return await self._decode_and_run(request, opts, parsed, reservation, started)

@@ -51,12 +51,13 @@ class Engine:
         device: torch.device,
         autocast_dtype: torch.dtype | None,
         channels_last: bool = True,
+        compile: str = "off",
         preset: str = "custom",
         checkpoint: str = "",
         checkpoint_sha256: str = "",
         random_weights: bool = False,
     ) -> None:
-        self.core = InferenceCore(model, objects, device, autocast_dtype, channels_last)
+        self.core = InferenceCore(model, objects, device, autocast_dtype, channels_last, compile)
         self._copy_stream = None  # CUDA: the host-to-device stream of the assembly thread
         self.model = self.core.model
         self.objects = objects
@@ -177,6 +178,7 @@ def load_engine(
     device: str = "auto",
     precision: str = "auto",
     channels_last: bool = True,
+    compile: str = "off",
 ) -> Engine:
     """Load ``checkpoint`` (None = the bundled default; when that is missing, a random-weight ``cpu`` preset
     checkpoint over the procedural objects, with a loud warning)."""
@@ -207,6 +209,7 @@ def load_engine(
         device=dev,
         autocast_dtype=resolve_precision(precision, dev),
         channels_last=channels_last,
+        compile=compile,
         preset=_preset_name(loaded.config, meta),
         checkpoint=checkpoint.name,
         checkpoint_sha256=file_sha256(checkpoint),

@@ -35,7 +35,7 @@ exception's text, see :func:`internal_error`); the stack goes to the log under t
 
 from __future__ import annotations
 
-import secrets
+import random
 from dataclasses import dataclass
 
 import grpc
@@ -189,8 +189,9 @@ def mapping_for(error: BaseException) -> ErrorMapping:
 
 
 def new_request_id() -> str:
-    """A short random id naming one call in the error body, the response headers and the log."""
-    return secrets.token_hex(8)
+    """A short random id naming one call in the error body, the response headers and the log (not a
+    secret: Python's PRNG, which costs a fraction of an os.urandom call on every request)."""
+    return f"{random.getrandbits(64):016x}"
 
 
 def internal_error(request_id: str) -> InternalError:

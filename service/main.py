@@ -107,7 +107,7 @@ class Runner:
         if self.engine is None:
             self.engine = await self._model_thread.call(
                 load_engine, cfg.checkpoint, device=cfg.device, precision=cfg.precision,
-                channels_last=cfg.channels_last,
+                channels_last=cfg.channels_last, compile=cfg.compile,
             )
         self.service = PoseService(self.engine, cfg, model_thread=self._model_thread)
         self._grpc = build_grpc_server(self.service, host=cfg.host, port=cfg.grpc_port, auth=auth)

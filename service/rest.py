@@ -412,7 +412,7 @@ class GuardMiddleware:
                 if int(length) > limit:
                     raise PayloadTooLarge(f"request body of {int(length)} bytes exceeds the limit of {limit}", field="body")
             if estimate and scope.get("method") == "POST":
-                self.service.admit(1)  # a full queue answers here: before routing, reading or parsing
+                self.service.admit()  # a full queue answers here: before routing, reading or parsing
                 if self.active >= cfg.http_max_concurrent_requests:
                     raise QueueFull(
                         f"too many concurrent requests ({self.active} of {cfg.http_max_concurrent_requests})",

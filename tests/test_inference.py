@@ -124,3 +124,37 @@ def test_one_precision_rule():
     for choice in ("auto", "bf16", "fp16"):
         assert _amp_dtype(choice, torch.device("cpu")) == resolve_precision(choice, "cpu")
     assert _amp_dtype("off", torch.device("cpu")) is None
+
+
+def test_compiled_backbone_pads_to_powers_of_two_and_keeps_the_poses(setup, monkeypatch):
+    """``compile``: the backbone runs only at padded batch sizes (powers of two), the padding is cut off,
+    and the poses equal the eager core's. The plumbing is checked with torch.compile's "eager" backend
+    (dynamo tracing without code generation) so that the test needs no compiler."""
+    from crt6d.model import inference
+
+    assert [inference.compiled_batch_size(b) for b in (1, 2, 3, 4, 5, 9, 16, 17)] == [1, 2, 4, 4, 8, 16, 16, 32]
+    seen: list[int] = []
+
+    def eager_compile(fn, mode, backend=None):
+        compiled = torch.compile(fn, dynamic=False, backend="eager")
+
+        def call(images):
+            seen.append(images.shape[0])
+            return compiled(images)
+
+        return call
+
+    monkeypatch.setattr(inference, "compile_backbone", eager_compile)
+    ckpt, data, img = setup
+    plain, _ = InferenceCore.from_checkpoint(ckpt, device="cpu", precision="fp32")
+    comp, _ = InferenceCore.from_checkpoint(ckpt, device="cpu", precision="fp32", compile="default")
+    assert plain.warm_batch_sizes(16) == [1, 16] and comp.warm_batch_sizes(12) == [1, 2, 4, 8, 16]
+    crops = comp.inputs(img, K, [o for o, _ in BOXES], [b for _, b in BOXES])  # 3 crops -> padded to 4
+    want, _ = plain.run(crops)
+    got, _ = comp.run(crops)
+    assert seen == [4]
+    for a, b in zip(want, got):
+        np.testing.assert_allclose(a.R, b.R, atol=1e-5)
+        np.testing.assert_allclose(a.t, b.t, rtol=1e-5, atol=1e-3)
+    with pytest.raises(ValueError, match="compile"):
+        InferenceCore(plain.model, plain.objects, "cpu", "fp32", compile="fast")

@@ -269,3 +269,25 @@ def test_prepared_batch_gives_the_cores_poses(engine):
         np.testing.assert_array_equal(a.R, b.R)
         np.testing.assert_array_equal(a.t, b.t)
         assert (a.kp2d is None) == (b.kp2d is None)
+
+
+def test_early_check_expects_the_recent_requests_crop_count(engine):
+    """Before a REST body is read its detection count is unknown: the early check asks for as many free
+    slots as recent requests brought, so a queue with fewer free slots refuses before reading the body."""
+    from crt6d.service.config import ServiceConfig
+
+    svc = core_mod.PoseService(engine, ServiceConfig(max_queue=8, max_batch_size=4, warmup=False))
+    held = svc.batcher.reserve(5)  # 3 slots free
+    try:
+        svc.admit()  # no request seen yet: one crop expected
+        for _ in range(40):  # what _run records for 5-detection requests
+            svc._crops_per_request += 0.1 * (5 - svc._crops_per_request)
+        with pytest.raises(E.QueueFull):
+            svc.admit()
+        svc.admit(1)
+        svc.admit(3)
+        with pytest.raises(E.QueueFull):
+            svc.admit(4)
+    finally:
+        held.release()
+    svc.admit()
