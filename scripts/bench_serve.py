@@ -8,7 +8,8 @@ The server is a real ``crt6d serve`` subprocess (so client and server do not sha
 asyncio in this process (REST: a lean keep-alive HTTP/1.1 client, gRPC: grpc.aio), sending the bundled
 sample image with ``--detections`` boxes per request (request bodies are built once); the "generator CPU"
 column is what this process used (the generator shares the machine with the server). The offline column times ``Engine.run_batch`` (crop tensors
-in, poses out; no image decoding or cropping) in this process, with the server stopped. Prints a markdown
+in, poses out; no image decoding or cropping) in this process, with the server stopped, before and after the
+served cells (the ceiling is the higher). Prints a markdown
 table, then the overload row (``--overload-clients`` REST clients that retry at once on 429: goodput) and
 the stream row (one gRPC stream of ``--stream-frames`` frames: frames/s, latency, the server's RSS at the
 start and end). Throughput depends on the machine: say which one when you quote it.
@@ -369,9 +370,14 @@ def main(argv: list[str] | None = None) -> int:
     modes = [m for m in [("on", args.max_batch_size, args.max_delay_ms), ("off", 1, 0.0)] if m[0] in args.modes]
     rows = []
     offline = {}
+    offline_runs: dict[int, list[float]] = {}
     for mode, batch, delay in modes:
-        # offline right before the served cells of the same batch size (the machine's load drifts)
-        offline[batch] = _offline(ckpt, batch, args.threads, max(min(2.0, 4 * args.duration), args.duration), args.device)
+        # offline right before and right after the served cells of the same batch size (the machine's speed
+        # drifts); the ceiling is the higher of the two
+        seconds = max(min(2.0, 4 * args.duration), args.duration)
+        offline_runs[batch] = [_offline(ckpt, batch, args.threads, seconds, args.device)]
+        offline[batch] = offline_runs[batch][0]
+        first_row = len(rows)
         proc, url, target = _start_server(ckpt, batch, delay, args.threads, args.device)
         try:
             meta = _fit_objects(meta, url)
@@ -383,6 +389,11 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"  {transport} batching={mode} clients={c}: {r['crops_per_s']:.1f} crops/s", file=sys.stderr)
         finally:
             _stop(proc)
+        offline_runs[batch].append(_offline(ckpt, batch, args.threads, seconds, args.device))
+        offline[batch] = max(offline_runs[batch])
+        for r in rows[first_row:]:
+            r["offline_crops_per_s"] = offline[batch]
+            r["offline_runs"] = offline_runs[batch]
     extra = {}
     if args.overload_clients or args.stream_frames:
         proc, url, target = _start_server(ckpt, args.max_batch_size, args.max_delay_ms, args.threads, args.device,
@@ -400,7 +411,10 @@ def main(argv: list[str] | None = None) -> int:
 
     print(f"\nmachine: {platform.machine()}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, "
           f"torch threads {args.threads}; "
-          f"{args.detections} crops/request; {args.duration:g} s per cell; checkpoint {Path(ckpt).name}\n")
+          f"{args.detections} crops/request; {args.duration:g} s per cell; checkpoint {Path(ckpt).name}; offline "
+          "crops/s before / after the served cells: "
+          + ", ".join(f"batch {b}: {' / '.join(f'{v:.1f}' for v in runs)}" for b, runs in offline_runs.items())
+          + " (the ceiling is the higher)\n")
     print("| transport | batching | clients | req/s | crops/s | p50 ms | p99 ms | errors | mean batch | model busy "
           "| generator CPU | offline crops/s (batch) | served / offline |")
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")

@@ -61,6 +61,10 @@ class ServiceConfig(BaseSettings):
     grpc_max_concurrent_rpcs: int = Field(
         64, ge=1, description="gRPC calls (streams included) served at once; more get RESOURCE_EXHAUSTED"
     )
+    enforce_retry_after: bool = Field(
+        True, description="REST: a connection that sends its next estimate request before the Retry-After of its "
+        "last 429 waits until then before admission is checked again (retry storms cost no CPU)",
+    )
     http_max_concurrent_requests: int = Field(
         64, ge=1, description="REST estimate requests (reading, decoding, queued) at once; more get 429"
     )

@@ -11,6 +11,7 @@ pydantic only checks JSON types here.
 from __future__ import annotations
 
 import asyncio
+import collections
 import dataclasses
 import json
 import logging
@@ -364,6 +365,8 @@ async def _disconnected(receive) -> None:
 # ------------------------------------------------------------------------------------------ the guard
 _REQUEST_ID_RE = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
 SMALL_BODY_LIMIT = 64 * 1024  # every path but POST /v1/estimate
+_RETRY_MEMORY = 4096  # connections whose Retry-After is remembered
+_MAX_RETRY_HOLD_S = 1.0  # an early retry waits at most this long (Retry-After may say more)
 
 
 class GuardMiddleware:
@@ -376,6 +379,29 @@ class GuardMiddleware:
         self.service = service
         self.auth = auth
         self.active = 0
+        # connection (client address, port) -> when its last 429's Retry-After ends (oldest first)
+        self._retry_at: collections.OrderedDict[tuple, float] = collections.OrderedDict()
+
+    async def _admit(self, scope) -> None:
+        """The early admission check of POST /v1/estimate. A connection that comes back before the
+        Retry-After of its last 429 first waits for it (at most ``_MAX_RETRY_HOLD_S``; unread, its body
+        costs nothing meanwhile), then is checked like any request: clients that retry at once cannot
+        keep the server busy refusing them."""
+        key = scope.get("client")
+        if key is not None and self.service.config.enforce_retry_after:
+            key = tuple(key)
+            until = self._retry_at.pop(key, None)
+            wait = 0.0 if until is None else until - time.monotonic()
+            if wait > 0:
+                await asyncio.sleep(wait)
+        try:
+            self.service.admit()
+        except QueueFull as exc:
+            if key is not None and self.service.config.enforce_retry_after:
+                self._retry_at[key] = time.monotonic() + min(exc.retry_after_s, _MAX_RETRY_HOLD_S)
+                while len(self._retry_at) > _RETRY_MEMORY:
+                    self._retry_at.popitem(last=False)
+            raise
 
     async def __call__(self, scope, receive, send) -> None:
         if scope["type"] != "http":
@@ -412,7 +438,7 @@ class GuardMiddleware:
                 if int(length) > limit:
                     raise PayloadTooLarge(f"request body of {int(length)} bytes exceeds the limit of {limit}", field="body")
             if estimate and scope.get("method") == "POST":
-                self.service.admit()  # a full queue answers here: before routing, reading or parsing
+                await self._admit(scope)  # a full queue answers here: before routing, reading or parsing
                 if self.active >= cfg.http_max_concurrent_requests:
                     raise QueueFull(
                         f"too many concurrent requests ({self.active} of {cfg.http_max_concurrent_requests})",

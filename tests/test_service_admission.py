@@ -291,3 +291,29 @@ def test_early_check_expects_the_recent_requests_crop_count(engine):
     finally:
         held.release()
     svc.admit()
+
+
+def test_early_retry_on_the_same_connection_waits_for_its_retry_after(gated3):
+    """A 429 is immediate; the same connection's next request, sent at once, is held (not answered, body
+    unread) instead of being refused again, and is admitted once the queue has room."""
+    s = gated3
+    th = _hold(s)
+    with grpc.insecure_channel(s.target) as ch:
+        stub = pose_service_pb2_grpc.PoseEstimatorStub(ch)
+        third = stub.Estimate.future(to_proto(body(dets=DETS[:1])), timeout=30)
+        assert _wait_until(lambda: s.service.batcher.depth == 3)  # full
+        with httpx.Client(base_url=s.url, timeout=30) as other:
+            assert other.post("/v1/estimate", json=body(dets=DETS[:1])).status_code == 429
+        with httpx.Client(base_url=s.url, timeout=30) as c:
+            assert c.post("/v1/estimate", json=body(dets=DETS[:1])).status_code == 429  # at once
+            decodes = s.decodes.calls
+            out: dict = {}
+            retry = threading.Thread(target=lambda: out.update(r=c.post("/v1/estimate", json=body(dets=DETS[:1]))))
+            retry.start()
+            retry.join(0.3)
+            assert retry.is_alive() and s.decodes.calls == decodes  # held, nothing read or decoded
+            s.gated.gate.set()  # the queue drains while the retry waits
+            retry.join(30)
+            assert out["r"].status_code == 200, out["r"].text
+        assert len(third.result().poses) == 1
+    th.join(30)
