@@ -258,17 +258,21 @@ async def _stream(grpc_target: str, png: bytes, meta: dict, frames: int, pid: in
             yield msg
 
     rss_start = _rss_mb(pid)
+    rss: list[tuple[int, float]] = []  # (frames answered, server RSS MB) at every tenth of the stream
+    step = max(1, frames // 10)
     async with grpc.aio.insecure_channel(grpc_target) as ch:
         stub = pose_service_pb2_grpc.PoseEstimatorStub(ch)
         t0 = time.monotonic()
         async for r in stub.StreamEstimate(gen(), timeout=3600):
             lat.append(time.perf_counter() - sent.pop(r.frame_id))
             errors += r.WhichOneof("result") == "error"
+            if len(lat) % step == 0:
+                rss.append((len(lat), _rss_mb(pid)))
         elapsed = time.monotonic() - t0
     return {"frames": frames, "frames_per_s": frames / elapsed, "errors": errors,
             "p50_ms": float(np.percentile(lat, 50) * 1e3) if lat else float("nan"),
             "p99_ms": float(np.percentile(lat, 99) * 1e3) if lat else float("nan"),
-            "rss_start_mb": rss_start, "rss_end_mb": _rss_mb(pid)}
+            "rss_start_mb": rss_start, "rss_end_mb": _rss_mb(pid), "rss_samples_mb": rss}
 
 
 def _model_stats(text: str) -> tuple[float, float, float]:
@@ -383,9 +387,12 @@ def main(argv: list[str] | None = None) -> int:
             meta = _fit_objects(meta, url)
             for transport in args.transports:
                 for c in args.concurrency:
+                    # the cell's own ceiling, measured just before it while the server idles
+                    here = _offline(ckpt, batch, args.threads, min(seconds, 3.0), args.device)
+                    offline_runs[batch].append(here)
                     r = asyncio.run(_cell(transport, url, target, png, meta, c, args.duration))
                     rows.append({"transport": transport, "batching": mode, "max_batch": batch, "clients": c, **r,
-                                 "offline_crops_per_s": offline[batch]})
+                                 "offline_crops_per_s": offline[batch], "offline_before_cell": here})
                     print(f"  {transport} batching={mode} clients={c}: {r['crops_per_s']:.1f} crops/s", file=sys.stderr)
         finally:
             _stop(proc)
@@ -393,7 +400,6 @@ def main(argv: list[str] | None = None) -> int:
         offline[batch] = max(offline_runs[batch])
         for r in rows[first_row:]:
             r["offline_crops_per_s"] = offline[batch]
-            r["offline_runs"] = offline_runs[batch]
     extra = {}
     if args.overload_clients or args.stream_frames:
         proc, url, target = _start_server(ckpt, args.max_batch_size, args.max_delay_ms, args.threads, args.device,
@@ -412,17 +418,18 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nmachine: {platform.machine()}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, "
           f"torch threads {args.threads}; "
           f"{args.detections} crops/request; {args.duration:g} s per cell; checkpoint {Path(ckpt).name}; offline "
-          "crops/s before / after the served cells: "
+          "crops/s before, between and after the served cells: "
           + ", ".join(f"batch {b}: {' / '.join(f'{v:.1f}' for v in runs)}" for b, runs in offline_runs.items())
-          + " (the ceiling is the higher)\n")
+          + " (the ceiling column is the highest)\n")
     print("| transport | batching | clients | req/s | crops/s | p50 ms | p99 ms | errors | mean batch | model busy "
-          "| generator CPU | offline crops/s (batch) | served / offline |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+          "| generator CPU | offline crops/s (batch) | served / offline | offline just before | served / that |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         print(f"| {r['transport']} | {r['batching']} (max {r['max_batch']}) | {r['clients']} | {r['requests_per_s']:.1f} | "
               f"{r['crops_per_s']:.1f} | {r['p50_ms']:.1f} | {r['p99_ms']:.1f} | {r['errors']} | "
               f"{r['mean_batch']:.1f} | {100 * r['model_busy']:.0f}% | {r['client_cpu_cores']:.2f} cores | "
-              f"{r['offline_crops_per_s']:.1f} ({r['max_batch']}) | {100 * r['crops_per_s'] / r['offline_crops_per_s']:.0f}% |")
+              f"{r['offline_crops_per_s']:.1f} ({r['max_batch']}) | {100 * r['crops_per_s'] / r['offline_crops_per_s']:.0f}% | "
+              f"{r['offline_before_cell']:.1f} | {100 * r['crops_per_s'] / r['offline_before_cell']:.0f}% |")
     if "overload" in extra:
         o = extra["overload"]
         print(f"\noverload (REST, {o['clients']} clients retrying at once on 429, --max-queue {args.overload_queue}): "
@@ -434,7 +441,8 @@ def main(argv: list[str] | None = None) -> int:
         st = extra["stream"]
         print(f"\nstream (gRPC, {st['frames']} frames in order): {st['frames_per_s']:.1f} frames/s, "
               f"p50 {st['p50_ms']:.1f} ms, p99 {st['p99_ms']:.1f} ms, {st['errors']} errors, server RSS "
-              f"{st['rss_start_mb']:.0f} MB at the start, {st['rss_end_mb']:.0f} MB at the end")
+              f"{st['rss_start_mb']:.0f} MB at the start, {st['rss_end_mb']:.0f} MB at the end; after every tenth: "
+              + ", ".join(f"{mb:.0f}" for _, mb in st["rss_samples_mb"]) + " MB")
     if args.json:
         args.json.write_text(json.dumps({"rows": rows, "offline_crops_per_s": offline, **extra}, indent=1))
     return 0
