@@ -25,6 +25,7 @@ from ._config import RetryPolicy, Timeout, TLSConfig
 from ._exceptions import CRT6DError, ProtocolError, StatusError, error_for_grpc, error_for_stream
 from ._retry import acall_with_retry, call_with_retry
 from .types import (
+    STREAM_MODES,
     EstimateRequest,
     EstimateResponse,
     ModelInfo,
@@ -156,7 +157,6 @@ def stream_result_from_proto(msg: pb.StreamEstimateResponse, latency_ms: float) 
     )
 
 
-STREAM_MODES = ("in_order", "latest")
 STREAM_MODE_KEY = "crt6d-stream-mode"  # call metadata read by the server
 
 

@@ -33,7 +33,7 @@ from ._cli_io import (
     load_detection_table,
 )
 from ._exceptions import CRT6DError
-from .types import EstimateRequest, Options
+from .types import STREAM_MODES, EstimateRequest, Options
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
 
@@ -98,7 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trace", action="store_true", help="ask for every iteration's pose and draw it")
     p.add_argument("--encoding", choices=("jpg", "png", "raw"), default="jpg", help="video frames: how to send")
     p.add_argument("--limit", type=int, help="stop after this many frames")
-    p.add_argument("--mode", choices=("in_order", "latest"),
+    p.add_argument("--mode", choices=STREAM_MODES,
                    help="in_order: every frame answered, in order; latest (live cameras): while the server is "
                         "behind, only the newest frame is answered and the skipped ones are reported "
                         "(default: the server's --stream-mode)")  # fmt: skip

@@ -20,6 +20,8 @@ import numpy as np
 
 from crt6d.model.draw import box_corners  # noqa: F401  (the project's one corner order)
 
+STREAM_MODES = ("in_order", "latest")  # StreamEstimate modes (the server's --stream-mode, per-call metadata)
+
 __all__ = [
     "Camera",
     "RigidPose",

@@ -94,7 +94,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--iters", type=int, default=5)
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch default)")
-    ap.add_argument("--compile", default="off", choices=("off", "default", "reduce-overhead", "max-autotune"),
+    from crt6d.model.inference import COMPILE_MODES
+
+    ap.add_argument("--compile", default="off", choices=COMPILE_MODES,
                     help="torch.compile the backbone (as crt6d serve --compile); the warm-up calls compile")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)

@@ -326,10 +326,9 @@ def compiled_batch_size(batch: int) -> int:
     return 1 << max(0, int(batch) - 1).bit_length()
 
 
-def compile_backbone(fn, mode: str, backend: str | None = None):
-    """``torch.compile`` of the backbone call with static shapes (``backend`` None = inductor)."""
-    kw = {"backend": backend} if backend else {"mode": mode}
-    return torch.compile(fn, dynamic=False, **kw)
+def compile_backbone(fn, mode: str):
+    """``torch.compile`` of the backbone call in ``mode``, static shapes."""
+    return torch.compile(fn, mode=mode, dynamic=False)
 
 
 def _index_batch(tree, sel: torch.Tensor, batch: int):

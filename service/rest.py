@@ -387,17 +387,16 @@ class GuardMiddleware:
         Retry-After of its last 429 first waits for it (at most ``_MAX_RETRY_HOLD_S``; unread, its body
         costs nothing meanwhile), then is checked like any request: clients that retry at once cannot
         keep the server busy refusing them."""
-        key = scope.get("client")
-        if key is not None and self.service.config.enforce_retry_after:
-            key = tuple(key)
-            until = self._retry_at.pop(key, None)
-            wait = 0.0 if until is None else until - time.monotonic()
+        client = scope.get("client")
+        key = tuple(client) if client and self.service.config.enforce_retry_after else None
+        if key is not None:
+            wait = self._retry_at.pop(key, 0.0) - time.monotonic()
             if wait > 0:
                 await asyncio.sleep(wait)
         try:
             self.service.admit()
         except QueueFull as exc:
-            if key is not None and self.service.config.enforce_retry_after:
+            if key is not None:
                 self._retry_at[key] = time.monotonic() + min(exc.retry_after_s, _MAX_RETRY_HOLD_S)
                 while len(self._retry_at) > _RETRY_MEMORY:
                     self._retry_at.popitem(last=False)

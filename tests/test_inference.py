@@ -135,7 +135,7 @@ def test_compiled_backbone_pads_to_powers_of_two_and_keeps_the_poses(setup, monk
     assert [inference.compiled_batch_size(b) for b in (1, 2, 3, 4, 5, 9, 16, 17)] == [1, 2, 4, 4, 8, 16, 16, 32]
     seen: list[int] = []
 
-    def eager_compile(fn, mode, backend=None):
+    def eager_compile(fn, mode):
         compiled = torch.compile(fn, dynamic=False, backend="eager")
 
         def call(images):
