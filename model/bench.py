@@ -3,7 +3,9 @@
 For each precision (fp32, bf16 autocast on CPU; fp32, fp16, bf16 on CUDA) and batch size, times the
 backbone (``encode``) and the cascade (``decode`` with 0..N refiners) separately, and prints crops/s
 plus the share of time in the backbone, the coarse head and each refiner (refiner i's time is
-decode(n_iter=i) - decode(n_iter=i-1)). Everything runs through the served inference core
+decode(n_iter=i) - decode(n_iter=i-1)). With ``--workers N`` the crops/s and ms/batch columns are of N
+threads each running whole batches at once (``crt6d serve --model-workers N``; each with ``--threads``
+torch threads, default cores / N), the shares stay those of one batch alone. Everything runs through the served inference core
 (:mod:`crt6d.model.inference`: crop packing, channels_last, autocast, inference_mode); crops/s is its
 whole batch call (uint8 crops in, trajectories out). Random weights (throughput does not depend on them).
 """
@@ -26,8 +28,30 @@ def _timeit(fn, sync, warmup: int, iters: int) -> float:
     return (time.perf_counter() - t0) / iters
 
 
+def _concurrent(fn, workers: int, iters: int) -> float:
+    """Seconds per call of ``fn`` with ``workers`` threads calling it ``iters`` times each at once (total
+    wall time / (workers * iters))."""
+    import threading
+
+    start = threading.Barrier(workers + 1)
+
+    def loop():
+        start.wait()
+        for _ in range(iters):
+            fn()
+
+    ts = [threading.Thread(target=loop) for _ in range(workers)]
+    for t in ts:
+        t.start()
+    start.wait()
+    t0 = time.perf_counter()
+    for t in ts:
+        t.join()
+    return (time.perf_counter() - t0) / (workers * iters)
+
+
 def bench(preset: str = "cpu", batches=(1, 8, 32), device: str = "cpu", precisions=None, warmup: int = 2,
-          iters: int = 5, min_seconds: float = 0.0, compile: str = "off") -> list[dict]:
+          iters: int = 5, min_seconds: float = 0.0, compile: str = "off", workers: int = 1) -> list[dict]:
     import numpy as np
     import torch
 
@@ -62,10 +86,16 @@ def bench(preset: str = "cpu", batches=(1, 8, 32), device: str = "cpu", precisio
             t_dec = [_timeit(lambda k=k: core.decode(feats, idx, box, K, n_iter=k), core.sync, warmup, n_it)
                      for k in range(core.n_refiners + 1)]
             t_full = _timeit(lambda: core.run(crops), core.sync, warmup, n_it)
+            ms_batch = 1e3 * t_full
+            if workers > 1:
+                _concurrent(lambda: core.run(crops), workers, max(warmup, 1))  # every thread warmed up
+                t_full = _concurrent(lambda: core.run(crops), workers, n_it)
+                ms_batch = 1e3 * t_full * workers  # each thread's own batch time
             refiner = [max(t_dec[k] - t_dec[k - 1], 0.0) for k in range(1, len(t_dec))]
             total = t_enc + t_dec[-1]
             rows.append({
-                "precision": prec, "compile": compile, "batch": B, "crops_per_s": B / t_full, "ms_per_batch": 1e3 * t_full,
+                "precision": prec, "compile": compile, "workers": workers, "batch": B, "crops_per_s": B / t_full,
+                "ms_per_batch": ms_batch,
                 "backbone_share": t_enc / total, "coarse_share": t_dec[0] / total,
                 "refiner_shares": [r / total for r in refiner],
             })
@@ -93,7 +123,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--precision", nargs="+", default=None, help="fp32 bf16 fp16 (default: per device)")
     ap.add_argument("--iters", type=int, default=5)
     ap.add_argument("--warmup", type=int, default=2)
-    ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch default)")
+    ap.add_argument("--threads", type=int, default=0,
+                    help="torch CPU threads (0 = torch default; with --workers N: cores / N)")
+    ap.add_argument("--workers", type=int, default=1,
+                    help="threads running batches at once, as crt6d serve --model-workers (crops/s is their sum)")
     from crt6d.model.inference import COMPILE_MODES
 
     ap.add_argument("--compile", default="off", choices=COMPILE_MODES,
@@ -104,13 +137,24 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
+    if args.workers < 1:
+        ap.error("--workers must be >= 1")
+    if args.workers > 1 and args.compile != "off":
+        ap.error("--workers > 1 needs --compile off (as crt6d serve)")
+    if args.workers > 1 and not args.threads:
+        import os
+
+        args.threads = max(1, len(os.sched_getaffinity(0)) // args.workers)
     if args.threads:
         torch.set_num_threads(args.threads)
     from crt6d.model.inference import resolve_device
 
     device = resolve_device(args.device).type
-    rows = bench(args.preset, args.batch, device, args.precision, args.warmup, args.iters, compile=args.compile)
+    rows = bench(args.preset, args.batch, device, args.precision, args.warmup, args.iters, compile=args.compile,
+                 workers=args.workers)
     machine = torch.cuda.get_device_name(0) if device == "cuda" else f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads"
+    if args.workers > 1:
+        machine += f" x {args.workers} workers"
     if args.json:
         print(json.dumps({"preset": args.preset, "device": device, "machine": machine, "rows": rows}, indent=2))
     else:

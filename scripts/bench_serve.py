@@ -7,9 +7,12 @@ with dynamic batching on and off (max batch 1), beside the offline model's crops
 The server is a real ``crt6d serve`` subprocess (so client and server do not share a GIL); clients are
 asyncio in this process (REST: a lean keep-alive HTTP/1.1 client, gRPC: grpc.aio), sending the bundled
 sample image with ``--detections`` boxes per request (request bodies are built once); the "generator CPU"
-column is what this process used (the generator shares the machine with the server). The offline column times ``Engine.run_batch`` (crop tensors
-in, poses out; no image decoding or cropping) in this process, with the server stopped, before and after the
-served cells (the ceiling is the higher). Prints a markdown
+column is what this process used (the generator shares the machine with the server). The offline figures time
+``Engine.run_batch`` (crop tensors in, poses out; no image decoding or cropping) in a fresh process, the
+server idle: its ceiling column is the best of both thread layouts (one model worker per core with one torch
+thread each, and one worker with every core), measured before and after the served cells; "offline just
+before" is the served layout, measured right before the cell (the machine's speed drifts). "model busy" is
+the time inside the model per second, summed over the model workers (up to workers x 100 %). Prints a markdown
 table, then the overload row (``--overload-clients`` REST clients that retry at once on 429: goodput) and
 the stream row (one gRPC stream of ``--stream-frames`` frames: frames/s, latency, the server's RSS at the
 start and end). Throughput depends on the machine: say which one when you quote it.
@@ -288,8 +291,11 @@ def _model_stats(text: str) -> tuple[float, float, float]:
     return busy, batches, crops
 
 
-def _offline(checkpoint: Path, batch: int, threads: int, seconds: float, device: str = "cpu") -> float:
-    """Model crops/s at ``batch`` through Engine.run_batch (what the batcher calls)."""
+def _offline_here(checkpoint: Path, batch: int, workers: int, threads: int, seconds: float, device: str) -> float:
+    """Model crops/s at ``batch`` through Engine.prepare + run_batch (what the batcher's threads call), with
+    ``workers`` threads each running whole batches on ``threads`` torch threads. Call in a fresh process."""
+    import threading
+
     import torch
 
     from crt6d.service.engine import load_engine
@@ -302,22 +308,50 @@ def _offline(checkpoint: Path, batch: int, threads: int, seconds: float, device:
     K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]])
     jobs = [CropJob(crop=rng.integers(0, 255, (s, s, 3), dtype=np.uint8), obj_idx=i % len(eng.objects.obj_ids),
                     box=np.array([320.0, 240.0, 120.0]), K=K, n_iter=eng.n_refiners) for i in range(batch)]
-    for _ in range(3):
-        eng.run_batch(jobs)
-    n, t0 = 0, time.monotonic()
-    while time.monotonic() - t0 < seconds or n < 5 * batch:
-        eng.run_batch(eng.prepare(jobs))  # assembly + compute, as the batcher's two threads do
-        n += batch
-    return n / (time.monotonic() - t0)
+    counts = [0] * workers
+
+    def run(i: int, stop_at: float | None, n_min: int) -> None:
+        while (stop_at is not None and time.monotonic() < stop_at) or counts[i] < n_min:
+            eng.run_batch(eng.prepare(jobs))
+            counts[i] += batch
+
+    warm = [threading.Thread(target=run, args=(i, None, 3 * batch)) for i in range(workers)]
+    [t.start() for t in warm]
+    [t.join() for t in warm]
+    counts[:] = [0] * workers
+    t0 = time.monotonic()
+    ts = [threading.Thread(target=run, args=(i, t0 + seconds, 2 * batch)) for i in range(workers)]
+    [t.start() for t in ts]
+    [t.join() for t in ts]
+    return sum(counts) / (time.monotonic() - t0)
 
 
-def _start_server(checkpoint: Path, max_batch: int, delay_ms: float, threads: int, device: str = "cpu",
+def _offline(checkpoint: Path, batch: int, workers: int, threads: int, seconds: float, device: str = "cpu") -> float:
+    """:func:`_offline_here` in a fresh process (so its torch threads start clean)."""
+    out = subprocess.run([sys.executable, __file__, "--offline-only", str(checkpoint), str(batch), str(workers),
+                          str(threads), str(seconds), device], check=True, capture_output=True, text=True)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def _layouts(workers: int | None, threads: int | None, device: str) -> tuple[tuple[int, int], list[tuple[int, int]]]:
+    """The served (workers, threads) layout as ``crt6d serve`` resolves it, and the layouts of the ceiling."""
+    from crt6d.service.model_thread import cpu_cores, resolve_workers
+
+    cores = cpu_cores()
+    dev = "cuda" if device.startswith("cuda") else "cpu"
+    w, t = resolve_workers(dev, workers, threads)
+    served = (w, t or (1 if dev == "cuda" else cores))
+    ceiling = [served] + [lay for lay in ((cores, 1), (1, cores)) if lay != served and dev == "cpu"]
+    return served, ceiling
+
+
+def _start_server(checkpoint: Path, max_batch: int, delay_ms: float, layout_flags: list[str], device: str = "cpu",
                   max_queue: int = 4096) -> tuple[subprocess.Popen, str, str]:
     import httpx
 
     hp, gp = _free_port(), _free_port()
     cmd = [sys.executable, "-m", "crt6d.client.cli", "serve", "--checkpoint", str(checkpoint), "--host", "127.0.0.1",
-           "--http-port", str(hp), "--grpc-port", str(gp), "--device", device, "--torch-threads", str(threads),
+           "--http-port", str(hp), "--grpc-port", str(gp), "--device", device, *layout_flags,
            "--max-batch-size", str(max_batch), "--max-delay-ms", str(delay_ms), "--max-queue", str(max_queue),
            "--log-level", "warning"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -354,7 +388,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--detections", type=int, default=5, help="crops per request")
     p.add_argument("--max-batch-size", type=int, default=16)
     p.add_argument("--max-delay-ms", type=float, default=5.0)
-    p.add_argument("--threads", type=int, default=2, help="torch threads (server and offline)")
+    p.add_argument("--model-workers", type=int, help="server model workers (default: crt6d serve's)")
+    p.add_argument("--threads", type=int, help="torch threads per model worker (default: crt6d serve's)")
     p.add_argument("--device", default="cpu", help="cpu or cuda (server and offline)")
     p.add_argument("--modes", nargs="+", default=["on", "off"], choices=["on", "off"],
                    help="dynamic batching on (max batch --max-batch-size) and/or off (max batch 1)")
@@ -363,7 +398,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--overload-queue", type=int, default=64, help="server --max-queue in the overload row")
     p.add_argument("--stream-frames", type=int, default=500, help="frames of the stream row (0 = skip)")
     p.add_argument("--json", type=Path, help="also write the rows as JSON")
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--offline-only"]:
+        ck, b, w, t, sec, dev = argv[1:7]
+        print(_offline_here(Path(ck), int(b), int(w), int(t), float(sec), dev))
+        return 0
     args = p.parse_args(argv)
+    layout, ceiling_layouts = _layouts(args.model_workers, args.threads, args.device)
+    layout_flags = ([] if args.model_workers is None else ["--model-workers", str(args.model_workers)]) + (
+        [] if args.threads is None else ["--torch-threads", str(args.threads)])
 
     ckpt = args.checkpoint
     if ckpt is None:
@@ -376,33 +419,32 @@ def main(argv: list[str] | None = None) -> int:
     offline = {}
     offline_runs: dict[int, list[float]] = {}
     for mode, batch, delay in modes:
-        # offline right before and right after the served cells of the same batch size (the machine's speed
-        # drifts); the ceiling is the higher of the two
+        # the ceiling: both thread layouts right before and right after the served cells of this batch size
+        # (the machine's speed drifts); each cell also gets the served layout's figure just before it
         seconds = max(min(2.0, 4 * args.duration), args.duration)
-        offline_runs[batch] = [_offline(ckpt, batch, args.threads, seconds, args.device)]
-        offline[batch] = offline_runs[batch][0]
+        ceil = lambda: [_offline(ckpt, batch, w, t, seconds, args.device) for w, t in ceiling_layouts]  # noqa: E731
+        offline_runs[batch] = ceil()
         first_row = len(rows)
-        proc, url, target = _start_server(ckpt, batch, delay, args.threads, args.device)
+        proc, url, target = _start_server(ckpt, batch, delay, layout_flags, args.device)
         try:
             meta = _fit_objects(meta, url)
             for transport in args.transports:
                 for c in args.concurrency:
-                    # the cell's own ceiling, measured just before it while the server idles
-                    here = _offline(ckpt, batch, args.threads, min(seconds, 3.0), args.device)
+                    here = _offline(ckpt, batch, *layout, min(seconds, 3.0), args.device)
                     offline_runs[batch].append(here)
                     r = asyncio.run(_cell(transport, url, target, png, meta, c, args.duration))
                     rows.append({"transport": transport, "batching": mode, "max_batch": batch, "clients": c, **r,
-                                 "offline_crops_per_s": offline[batch], "offline_before_cell": here})
+                                 "offline_before_cell": here})
                     print(f"  {transport} batching={mode} clients={c}: {r['crops_per_s']:.1f} crops/s", file=sys.stderr)
         finally:
             _stop(proc)
-        offline_runs[batch].append(_offline(ckpt, batch, args.threads, seconds, args.device))
+        offline_runs[batch] += ceil()
         offline[batch] = max(offline_runs[batch])
         for r in rows[first_row:]:
             r["offline_crops_per_s"] = offline[batch]
     extra = {}
     if args.overload_clients or args.stream_frames:
-        proc, url, target = _start_server(ckpt, args.max_batch_size, args.max_delay_ms, args.threads, args.device,
+        proc, url, target = _start_server(ckpt, args.max_batch_size, args.max_delay_ms, layout_flags, args.device,
                                           max_queue=max(args.overload_queue, args.max_batch_size))
         try:
             meta = _fit_objects(meta, url)
@@ -416,9 +458,10 @@ def main(argv: list[str] | None = None) -> int:
             _stop(proc)
 
     print(f"\nmachine: {platform.machine()}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, "
-          f"torch threads {args.threads}; "
+          f"server: {layout[0]} model worker(s) x {layout[1]} torch thread(s); offline ceiling layouts (workers x "
+          f"threads): {', '.join(f'{w} x {t}' for w, t in ceiling_layouts)}; "
           f"{args.detections} crops/request; {args.duration:g} s per cell; checkpoint {Path(ckpt).name}; offline "
-          "crops/s before, between and after the served cells: "
+          "crops/s (the ceiling layouts before, the served layout before each cell, the ceiling layouts after): "
           + ", ".join(f"batch {b}: {' / '.join(f'{v:.1f}' for v in runs)}" for b, runs in offline_runs.items())
           + " (the ceiling column is the highest)\n")
     print("| transport | batching | clients | req/s | crops/s | p50 ms | p99 ms | errors | mean batch | model busy "

@@ -17,10 +17,12 @@ Two threads do the work, so the model never waits for the host:
    accumulate while the model runs), pops up to ``max_batch_size`` crops, drops - before any compute -
    abandoned crops and crops past their deadline, and runs ``prepare(jobs)`` (stack the crops, copy them
    to the device) while the model thread computes the previous batch;
-2. the *model* thread (the server's :class:`~crt6d.service.model_thread.ModelThread`, which also loaded
-   the model), which alone runs the model, takes the prepared batch (a hand-over slot of one),
-   runs ``compute(prepared)`` and resolves each crop's asyncio future back on its event loop with
-   ``loop.call_soon_threadsafe`` (one callback per batch).
+2. the *model* workers (the threads of the server's :class:`~crt6d.service.model_thread.ModelThread`
+   pool, which also loaded the model; one per core on a CPU, one on a GPU), which alone run the model:
+   a free worker takes the prepared batch (a hand-over slot of one), runs ``compute(prepared)`` and
+   resolves each crop's asyncio future back on its event loop with ``loop.call_soon_threadsafe`` (one
+   callback per batch). With several workers, several batches compute at once, and a batch is due as
+   soon as any worker is free.
 
 With only ``run_batch(jobs)`` (no ``prepare``/``compute``) the assembly step just pops the jobs.
 
@@ -92,7 +94,14 @@ class Batcher:
         metrics: ServiceMetrics | None = None,
         thread_name: str = "crt6d-model",
         model_thread: "ModelThread | None" = None,
+        workers: int = 1,
     ) -> None:
+        """``model_thread``: the pool whose threads run the model loop (one loop per thread of the pool);
+        without it the batcher starts ``workers`` model threads of its own."""
+        if model_thread is not None:
+            workers = model_thread.workers
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
         if max_batch_size < 1 or max_queue < max_batch_size or max_delay_s < 0:
             raise ValueError("need max_batch_size >= 1, max_queue >= max_batch_size, max_delay_s >= 0")
         if (prepare is None) != (compute is None) or (run_batch is None) == (compute is None):
@@ -110,25 +119,27 @@ class Batcher:
         self._used = 0  # slots held: reserved (not yet submitted) + queued crops nobody gave up on
         self._live = 0  # queued crops nobody gave up on
         self._dead = 0  # abandoned crops still in the deque
-        self._pending = 0  # batches popped and not yet computed (the model is free at 0)
+        self.workers = int(workers)
+        self._pending = 0  # batches popped and not yet computed (a worker is free below self.workers)
         self._handoff: Any = None  # (jobs, expired, prepared) waiting for the model thread
         self._stopping = False
         self._assembly_done = False
-        self._crops_per_s = 0.0  # EWMA of model throughput, for Retry-After
-        # the model loop runs on ``model_thread`` when given (the thread that loaded the model: see
-        # crt6d.service.model_thread), else on a thread of its own
+        self._crops_per_s = 0.0  # EWMA of one worker's throughput, for Retry-After
+        # the model loops run on ``model_thread`` when given (the threads that loaded the model: see
+        # crt6d.service.model_thread), else on threads of their own
         self._model_thread = model_thread
-        self._model_done: Any = None  # its Future while it runs on model_thread
+        self._model_done: list[Any] = []  # their Futures while they run on model_thread
         self._threads = [threading.Thread(target=self._assembler, name=f"{thread_name}-assembly", daemon=True)]
         if model_thread is None:
-            self._threads.append(threading.Thread(target=self._model_worker, name=thread_name, daemon=True))
+            self._threads += [threading.Thread(target=self._model_worker, name=f"{thread_name}-{i}", daemon=True)
+                              for i in range(self.workers)]
 
     # ------------------------------------------------------------------------------------- event-loop side
     def start(self) -> None:
         for t in self._threads:
             t.start()
         if self._model_thread is not None:
-            self._model_done = self._model_thread.submit(self._model_worker)
+            self._model_done = [self._model_thread.submit(self._model_worker) for _ in range(self.workers)]
 
     @property
     def depth(self) -> int:
@@ -146,7 +157,7 @@ class Batcher:
 
     def retry_after_s(self) -> float:
         """Seconds until the current queue has likely drained (at least 1)."""
-        rate = self._crops_per_s
+        rate = self._crops_per_s * self.workers
         return float(min(60, max(1, math.ceil(self.depth / rate)))) if rate > 0 else 1.0
 
     def queue_full(self, n: int = 1) -> QueueFull:
@@ -233,11 +244,12 @@ class Batcher:
         for t in self._threads:
             if t.is_alive():
                 t.join(None if end is None else max(0.0, end - time.monotonic()))
-        if self._model_done is not None:
+        for done in self._model_done:
             try:
-                self._model_done.result(None if end is None else max(0.0, end - time.monotonic()))
+                done.result(None if end is None else max(0.0, end - time.monotonic()))
             except concurrent.futures.TimeoutError:
                 log.warning("model thread still busy after stop(%s)", timeout)
+                break
 
     # ------------------------------------------------------------------------------------ assembly thread
     def _pop_dead_head(self) -> None:
@@ -258,9 +270,9 @@ class Batcher:
                 if self._live >= self.max_batch_size or self._stopping:
                     break
                 wait = self._queue[0].enqueued_at + self.max_delay_s - time.monotonic()
-                if wait <= 0 and self._pending == 0:
+                if wait <= 0 and self._pending < self.workers:
                     break
-                self._cond.wait(wait if wait > 0 else None)  # None: until the model is free
+                self._cond.wait(wait if wait > 0 else None)  # None: until a worker is free
             live: list[CropJob] = []
             expired: list[CropJob] = []
             now = time.monotonic()

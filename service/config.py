@@ -41,7 +41,15 @@ class ServiceConfig(BaseSettings):
         description="torch.compile the backbone with this mode (reduce-overhead = CUDA graphs on a GPU); batches "
         "are padded to a power of two and every padded size up to max_batch_size is compiled during warm-up",
     )
-    torch_threads: int | None = Field(None, ge=1, description="torch intra-op threads (None = torch default)")
+    torch_threads: int | None = Field(
+        None, ge=1, description="torch intra-op threads of each model worker (None: torch's default for one "
+        "worker, cores / model_workers for several)",
+    )
+    model_workers: int | None = Field(
+        None, ge=1, description="threads running model batches at once (None = 1); on a CPU, several workers "
+        "with fewer torch threads each can raise throughput under load at some latency cost (keep model_workers "
+        "x torch_threads <= cores)",
+    )
     warmup: bool = Field(True, description="run warm-up batches through the batcher before turning ready")
 
     # transports
@@ -114,6 +122,8 @@ class ServiceConfig(BaseSettings):
             raise ValueError("tls_cert and tls_key must be given together")
         if self.tls_client_ca is not None and self.tls_cert is None:
             raise ValueError("tls_client_ca (mutual TLS) needs tls_cert and tls_key")
+        if self.compile != "off" and self.model_workers not in (None, 1):
+            raise ValueError(f"compile={self.compile!r} runs on one model worker; model_workers is {self.model_workers}")
         if self.metrics_auth and self.auth_token_file is None:
             raise ValueError("metrics_auth needs auth_token_file")
         return self

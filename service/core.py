@@ -197,8 +197,9 @@ class PoseService:
         metrics: ServiceMetrics | None = None,
         model_thread: ModelThread | None = None,
     ) -> None:
-        """``model_thread``: the thread that loaded ``engine``; batches run on it (see
-        :mod:`crt6d.service.model_thread`). None: the batcher starts a model thread of its own."""
+        """``model_thread``: the pool that loaded ``engine``; batches run on its threads (see
+        :mod:`crt6d.service.model_thread`). None: the batcher starts ``config.model_workers`` (default 1)
+        model threads of its own."""
         self.engine = engine
         self.config = config
         self.metrics = metrics if metrics is not None else ServiceMetrics()
@@ -213,6 +214,7 @@ class PoseService:
             max_queue=config.max_queue,
             metrics=self.metrics,
             model_thread=model_thread,
+            workers=config.model_workers or 1,
         )
         self._pool = ThreadPoolExecutor(config.decode_workers, thread_name_prefix="crt6d-decode")
         self._decoding = 0  # requests waiting for or in the decode pool (bounded by max_decode_queue)
@@ -274,15 +276,19 @@ class PoseService:
 
     async def _warmup(self) -> None:
         """The inference core's warm-up crops, through the batcher (batch sizes 1 and max_batch_size; with
-        ``compile``, every padded batch size)."""
+        ``compile``, every padded batch size), one batch per model worker at once so that every worker
+        runs each size."""
         n = self.config.max_batch_size
         for size in self.engine.core.warm_batch_sizes(n):
-            jobs = [
-                CropJob(crop=c.crop, obj_idx=c.obj_idx, box=c.box, K=c.K, n_iter=self.max_iterations,
-                        init_R=c.init_R, init_t=c.init_t)
-                for c in self.engine.warmup_inputs(size)
-            ]
-            await asyncio.gather(*self.batcher.submit(jobs))
+            futures = []
+            for _ in range(max(1, min(self.batcher.workers, self.batcher.max_queue // size))):
+                jobs = [
+                    CropJob(crop=c.crop, obj_idx=c.obj_idx, box=c.box, K=c.K, n_iter=self.max_iterations,
+                            init_R=c.init_R, init_t=c.init_t)
+                    for c in self.engine.warmup_inputs(size)
+                ]
+                futures += self.batcher.submit(jobs)
+            await asyncio.gather(*futures)
 
     async def drain(self, grace_s: float) -> bool:
         """Turn not-ready, refuse new work, wait up to ``grace_s`` for in-flight requests. True if all done."""

@@ -95,15 +95,18 @@ class Runner:
         from crt6d.service.core import PoseService
         from crt6d.service.engine import load_engine
         from crt6d.service.grpc_server import build_grpc_server
-        from crt6d.service.model_thread import ModelThread, set_torch_threads
+        from crt6d.service.model_thread import ModelThread, resolve_workers, set_torch_threads
         from crt6d.service.rest import create_app
         from crt6d.service.security import TokenAuth
 
         cfg = self.config
         auth = TokenAuth.from_config(cfg)
-        # torch's parallel work (threads setting, loading, warm-up, batches) stays on one thread
-        self._model_thread = ModelThread()
-        await self._model_thread.call(set_torch_threads, cfg.torch_threads)
+        # torch's work (threads setting, loading, warm-up, batches) stays on the model pool
+        device_type = self.engine.device.type if self.engine is not None else _device_type(cfg.device)
+        workers, threads = resolve_workers(device_type, cfg.model_workers, cfg.torch_threads, cfg.compile)
+        self._model_thread = ModelThread(workers=workers)
+        threads = await self._model_thread.call(set_torch_threads, threads)
+        log.info("model: %d worker(s) x %d torch thread(s) on %s", workers, threads, device_type)
         if self.engine is None:
             self.engine = await self._model_thread.call(
                 load_engine, cfg.checkpoint, device=cfg.device, precision=cfg.precision,
@@ -171,6 +174,15 @@ class Runner:
             await self.service.close()
         if self._model_thread is not None:
             self._model_thread.shutdown(wait=False)
+
+
+def _device_type(device: str) -> str:
+    """"cpu" or "cuda" for a device setting (auto = CUDA when available), without starting any torch work."""
+    if device != "auto":
+        return device
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
 
 
 async def serve(config: ServiceConfig) -> int:

@@ -30,3 +30,11 @@ def test_bench_model_prints_a_table():
     out = run("bench-model", "--preset", "tiny", "--batch", "1", "2", "--iters", "1", "--warmup", "1", "--precision", "fp32")
     rows = [l for l in out.splitlines() if l.startswith("| fp32")]
     assert len(rows) == 2 and "refiner 3" in out
+
+
+def test_bench_model_with_several_workers():
+    d = json.loads(run("bench-model", "--preset", "tiny", "--batch", "2", "--iters", "2", "--warmup", "1",
+                       "--precision", "fp32", "--workers", "2", "--threads", "1", "--json"))
+    assert "x 2 workers" in d["machine"]
+    (row,) = d["rows"]
+    assert row["workers"] == 2 and row["crops_per_s"] > 0 and row["ms_per_batch"] > 0

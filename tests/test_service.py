@@ -283,6 +283,31 @@ def test_concurrent_clients_are_batched_and_right(http, server):
         assert metric(after, "crt6d_stage_duration_seconds_count", stage=stage) > 0
 
 
+def test_two_model_workers_serve_the_same_poses(http, engine):
+    """``model_workers=2``: concurrent requests computed on two model threads get the poses that the
+    one-worker server gives for each alone."""
+    rng = np.random.default_rng(1)
+    inputs = [body(dets=[{"obj_id": 1 + i % 6, "bbox": [rng.uniform(50, 450), rng.uniform(50, 300), 90, 80]}
+                         for _ in range(3)]) for i in range(6)]
+    reference = [poses_of(http.post("/v1/estimate", json=b).json()) for b in inputs]
+    with ServerThread(_config(model_workers=2, torch_threads=1, max_batch_size=4), engine) as s:
+        assert s.service.batcher.workers == 2
+        results: list = [None] * len(inputs)
+
+        def client(i: int) -> None:
+            with httpx.Client(base_url=s.url, timeout=60) as c:
+                results[i] = c.post("/v1/estimate", json=inputs[i])
+
+        threads = [threading.Thread(target=client, args=(i,)) for i in range(len(inputs))]
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join(120)
+    for r, ref in zip(results, reference):
+        assert r.status_code == 200, r.text
+        assert_close(*poses_of(r.json()), *ref)
+
+
 # ---------------------------------------------------------------------------------------------- bad input
 def _big_png() -> bytes:
     return cv2.imencode(".png", np.zeros((1000, 1000, 3), np.uint8))[1].tobytes()

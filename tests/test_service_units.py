@@ -184,3 +184,52 @@ def test_cpu_packing_is_numpy_and_equals_the_torch_conversion():
     plain = pack_images(crops, "cpu", channels_last=False)
     assert torch.equal(cl, ref) and torch.equal(plain, ref)
     assert cl.is_contiguous(memory_format=torch.channels_last) and plain.is_contiguous()
+
+
+def test_several_model_workers_compute_batches_at_once():
+    """With a pool of two model workers, two batches are computed at the same time on two different threads
+    of the pool (each compute waits at a two-party barrier: with one worker it would time out)."""
+    from crt6d.service.model_thread import ModelThread
+
+    mt = ModelThread(workers=2)
+    barrier = threading.Barrier(2, timeout=5)
+    seen: list[int] = []
+
+    def compute(jobs):
+        seen.append(threading.get_ident())
+        barrier.wait()
+        return _Recorder()(jobs)
+
+    async def run():
+        b = Batcher(compute, max_batch_size=2, max_delay_s=0.0, max_queue=8, model_thread=mt)
+        assert b.workers == 2
+        b.start()
+        results = await asyncio.wait_for(asyncio.gather(*b.submit([_job() for _ in range(4)])), 10)
+        b.stop(5)
+        return results
+
+    assert len(asyncio.run(run())) == 4
+    assert len(set(seen)) == 2
+    mt.shutdown()
+
+
+def test_model_workers_and_torch_threads_fill_the_cores():
+    from crt6d.service.model_thread import resolve_workers
+
+    assert resolve_workers("cpu", None, None, cores=4) == (1, None)   # default: one worker, torch's threads
+    assert resolve_workers("cpu", None, 2, cores=4) == (1, 2)
+    assert resolve_workers("cpu", 2, None, cores=4) == (2, 2)         # several workers share the cores
+    assert resolve_workers("cpu", 4, None, cores=4) == (4, 1)
+    assert resolve_workers("cpu", 3, 1, cores=4) == (3, 1)
+    assert resolve_workers("cuda", None, None, cores=16) == (1, None)  # a GPU runs one batch at a time
+    assert resolve_workers("cpu", None, None, compile="default", cores=4) == (1, None)
+    with pytest.raises(ValueError, match="one worker"):
+        resolve_workers("cpu", 2, None, compile="default", cores=4)
+
+
+def test_compile_with_several_workers_is_refused_by_the_settings():
+    from crt6d.service.config import ServiceConfig
+
+    with pytest.raises(ValueError, match="model_workers"):
+        ServiceConfig(compile="default", model_workers=2)
+    assert ServiceConfig(compile="default", model_workers=1).model_workers == 1
