@@ -249,7 +249,9 @@ echo "ready after $READY_S s (podman run -> /readyz 200)"
 UID_IN=$(podman exec "$NAME" id -u)
 [ "$UID_IN" = 10001 ] || die "server runs as uid $UID_IN, not 10001"
 podman logs "$NAME" 2>&1 | grep -E "ready:|RANDOM" || true
-podman logs "$NAME" 2>&1 | grep -q "RANDOM WEIGHTS" && die "the image serves random weights (no bundled model)"
+# logs read whole first: grep -q in a pipe can end it early, and pipefail then fails on podman's SIGPIPE
+LOGS=$(podman logs "$NAME" 2>&1 || true)
+grep -q "RANDOM WEIGHTS" <<<"$LOGS" && die "the image serves random weights (no bundled model)"
 
 # ---------------------------------------------------------------------------------- client checks
 # the project's client on the host: this python3 if it imports crt6d.client, else a venv in the cache
@@ -318,7 +320,8 @@ STOP_S=$(secs "$t0" "$(now)")
 EXIT=$(podman inspect --format '{{.State.ExitCode}}' "$NAME")
 podman logs "$NAME" 2>&1 | grep -E "signal received|drained|stopped" || true
 [ "$EXIT" = 0 ] || die "exit code $EXIT after SIGTERM (137 = killed after the stop timeout)"
-podman logs "$NAME" 2>&1 | grep -q "drained" || die "no 'drained' in the logs"
+LOGS=$(podman logs "$NAME" 2>&1 || true)
+grep -q "drained" <<<"$LOGS" || die "no 'drained' in the logs"
 python3 -c "import sys; sys.exit(0 if float(sys.argv[1]) < float(sys.argv[2]) else 1)" "$STOP_S" "$STOP_TIMEOUT" \
     || die "stop took $STOP_S s (timeout $STOP_TIMEOUT s)"
 echo "stopped in $STOP_S s, exit code 0"
