@@ -28,7 +28,7 @@ def _timeit(fn, sync, warmup: int, iters: int) -> float:
     return (time.perf_counter() - t0) / iters
 
 
-def _concurrent(fn, workers: int, iters: int) -> float:
+def concurrent_time(fn, workers: int, iters: int) -> float:
     """Seconds per call of ``fn`` with ``workers`` threads calling it ``iters`` times each at once (total
     wall time / (workers * iters))."""
     import threading
@@ -88,8 +88,8 @@ def bench(preset: str = "cpu", batches=(1, 8, 32), device: str = "cpu", precisio
             t_full = _timeit(lambda: core.run(crops), core.sync, warmup, n_it)
             ms_batch = 1e3 * t_full
             if workers > 1:
-                _concurrent(lambda: core.run(crops), workers, max(warmup, 1))  # every thread warmed up
-                t_full = _concurrent(lambda: core.run(crops), workers, n_it)
+                concurrent_time(lambda: core.run(crops), workers, max(warmup, 1))  # every thread warmed up
+                t_full = concurrent_time(lambda: core.run(crops), workers, n_it)
                 ms_batch = 1e3 * t_full * workers  # each thread's own batch time
             refiner = [max(t_dec[k] - t_dec[k - 1], 0.0) for k in range(1, len(t_dec))]
             total = t_enc + t_dec[-1]

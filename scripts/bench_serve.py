@@ -294,10 +294,9 @@ def _model_stats(text: str) -> tuple[float, float, float]:
 def _offline_here(checkpoint: Path, batch: int, workers: int, threads: int, seconds: float, device: str) -> float:
     """Model crops/s at ``batch`` through Engine.prepare + run_batch (what the batcher's threads call), with
     ``workers`` threads each running whole batches on ``threads`` torch threads. Call in a fresh process."""
-    import threading
-
     import torch
 
+    from crt6d.model.bench import concurrent_time
     from crt6d.service.engine import load_engine
     from crt6d.service.schemas import CropJob
 
@@ -308,22 +307,11 @@ def _offline_here(checkpoint: Path, batch: int, workers: int, threads: int, seco
     K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]])
     jobs = [CropJob(crop=rng.integers(0, 255, (s, s, 3), dtype=np.uint8), obj_idx=i % len(eng.objects.obj_ids),
                     box=np.array([320.0, 240.0, 120.0]), K=K, n_iter=eng.n_refiners) for i in range(batch)]
-    counts = [0] * workers
-
-    def run(i: int, stop_at: float | None, n_min: int) -> None:
-        while (stop_at is not None and time.monotonic() < stop_at) or counts[i] < n_min:
-            eng.run_batch(eng.prepare(jobs))
-            counts[i] += batch
-
-    warm = [threading.Thread(target=run, args=(i, None, 3 * batch)) for i in range(workers)]
-    [t.start() for t in warm]
-    [t.join() for t in warm]
-    counts[:] = [0] * workers
-    t0 = time.monotonic()
-    ts = [threading.Thread(target=run, args=(i, t0 + seconds, 2 * batch)) for i in range(workers)]
-    [t.start() for t in ts]
-    [t.join() for t in ts]
-    return sum(counts) / (time.monotonic() - t0)
+    step = lambda: eng.run_batch(eng.prepare(jobs))  # noqa: E731
+    concurrent_time(step, workers, 2)  # warm-up on every thread
+    per_batch = concurrent_time(step, workers, 2)  # sizes the timed run
+    iters = max(2, round(seconds / max(per_batch * workers, 1e-6)))
+    return batch / concurrent_time(step, workers, iters)
 
 
 def _offline(checkpoint: Path, batch: int, workers: int, threads: int, seconds: float, device: str = "cpu") -> float:

@@ -18,7 +18,7 @@ Two threads do the work, so the model never waits for the host:
    abandoned crops and crops past their deadline, and runs ``prepare(jobs)`` (stack the crops, copy them
    to the device) while the model thread computes the previous batch;
 2. the *model* workers (the threads of the server's :class:`~crt6d.service.model_thread.ModelThread`
-   pool, which also loaded the model; one per core on a CPU, one on a GPU), which alone run the model:
+   pool, which also loaded the model; one unless ``--model-workers`` says more), which alone run the model:
    a free worker takes the prepared batch (a hand-over slot of one), runs ``compute(prepared)`` and
    resolves each crop's asyncio future back on its event loop with ``loop.call_soon_threadsafe`` (one
    callback per batch). With several workers, several batches compute at once, and a batch is due as

@@ -92,6 +92,7 @@ class Runner:
     async def start(self) -> None:
         import uvicorn
 
+        from crt6d.model.inference import resolve_device
         from crt6d.service.core import PoseService
         from crt6d.service.engine import load_engine
         from crt6d.service.grpc_server import build_grpc_server
@@ -102,7 +103,7 @@ class Runner:
         cfg = self.config
         auth = TokenAuth.from_config(cfg)
         # torch's work (threads setting, loading, warm-up, batches) stays on the model pool
-        device_type = self.engine.device.type if self.engine is not None else _device_type(cfg.device)
+        device_type = self.engine.device.type if self.engine is not None else resolve_device(cfg.device).type
         workers, threads = resolve_workers(device_type, cfg.model_workers, cfg.torch_threads, cfg.compile)
         self._model_thread = ModelThread(workers=workers)
         threads = await self._model_thread.call(set_torch_threads, threads)
@@ -174,15 +175,6 @@ class Runner:
             await self.service.close()
         if self._model_thread is not None:
             self._model_thread.shutdown(wait=False)
-
-
-def _device_type(device: str) -> str:
-    """"cpu" or "cuda" for a device setting (auto = CUDA when available), without starting any torch work."""
-    if device != "auto":
-        return device
-    import torch
-
-    return "cuda" if torch.cuda.is_available() else "cpu"
 
 
 async def serve(config: ServiceConfig) -> int:

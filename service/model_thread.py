@@ -81,7 +81,6 @@ def resolve_workers(device_type: str, workers: int | None, torch_threads: int | 
     Unset workers: one (on CUDA the GPU runs one batch at a time). Unset torch threads: torch's default
     (every core) for one worker, ``cores // workers`` for several on a CPU. ``compile`` other than "off"
     needs a single worker (compiled graphs are not shared between threads here)."""
-    cores = cpu_cores() if cores is None else cores
     if compile != "off":
         if workers not in (None, 1):
             raise ValueError(f"model_workers={workers} with compile={compile!r}: a compiled model runs on one worker")
@@ -89,9 +88,10 @@ def resolve_workers(device_type: str, workers: int | None, torch_threads: int | 
     workers = workers or 1
     if device_type != "cpu" or workers == 1:
         return workers, torch_threads
+    cores = cpu_cores() if cores is None else cores
     if torch_threads is None:
         torch_threads = max(1, cores // workers)
-    if workers > 1 and torch_threads > 1 and workers * torch_threads > cores:
+    if torch_threads > 1 and workers * torch_threads > cores:
         log.warning("model_workers=%d x torch_threads=%d is more than the %d cores: OpenMP teams will oversubscribe "
                     "them and run slowly", workers, torch_threads, cores)
     return workers, torch_threads
