@@ -10,8 +10,11 @@ sample image with ``--detections`` boxes per request (request bodies are built o
 column is what this process used (the generator shares the machine with the server). The offline figures time
 ``Engine.run_batch`` (crop tensors in, poses out; no image decoding or cropping) in a fresh process, the
 server idle: its ceiling column is the best of both thread layouts (one model worker per core with one torch
-thread each, and one worker with every core), measured before and after the served cells; "offline just
-before" is the served layout, measured right before the cell (the machine's speed drifts). "model busy" is
+thread each, and one worker with every core), measured before and after the served cells; "offline around"
+is the served layout, measured right before and right after the cell (the machine's speed drifts), and
+"served / around" the cell's crops/s over their mean. ``--repeat N`` runs every cell and the overload row N
+times, interleaved, and prints medians (on a virtual machine whose speed swings, one run says little).
+"errors" are failed requests; "rejected" are the admission's 429 / RESOURCE_EXHAUSTED answers. "model busy" is
 the time inside the model per second, summed over the model workers (up to workers x 100 %). Prints a markdown
 table, then the overload row (``--overload-clients`` REST clients that retry at once on 429: goodput) and
 the stream row (one gRPC stream of ``--stream-frames`` frames: frames/s, latency, the server's RSS at the
@@ -138,7 +141,7 @@ async def _cell(transport: str, http_url: str, grpc_target: str, png: bytes, met
     body = json.dumps({**meta, "image": base64.b64encode(png).decode()}).encode()
     msg = _grpc_request(png, meta)
     lat: list[float] = []
-    errors = 0
+    errors = rejected = 0
     async with httpx.AsyncClient(base_url=http_url, timeout=60,
                                  limits=httpx.Limits(max_connections=clients + 4)) as http, \
             grpc.aio.insecure_channel(grpc_target) as ch:
@@ -147,27 +150,31 @@ async def _cell(transport: str, http_url: str, grpc_target: str, png: bytes, met
         raw = [_RawHTTP(*_host_port(http_url), "/v1/estimate", body) for _ in range(clients)]
         free = list(raw)
 
-        async def once() -> bool:
+        async def once() -> str:
+            """One request: "ok", "rejected" (429 / RESOURCE_EXHAUSTED: the admission refusing) or "error"."""
             if transport == "rest":
                 conn = free.pop()
                 try:
-                    return await conn.post() == 200
+                    status = await conn.post()
                 finally:
                     free.append(conn)
+                return "ok" if status == 200 else "rejected" if status == 429 else "error"
             try:
                 await stub.Estimate(msg, timeout=60)
-                return True
-            except grpc.aio.AioRpcError:
-                return False
+                return "ok"
+            except grpc.aio.AioRpcError as exc:
+                return "rejected" if exc.code() == grpc.StatusCode.RESOURCE_EXHAUSTED else "error"
 
         async def worker(stop_at: float, record: bool) -> None:
-            nonlocal errors
+            nonlocal errors, rejected
             while time.monotonic() < stop_at:
                 t0 = time.perf_counter()
-                ok = await once()
+                outcome = await once()
                 if record:
-                    lat.append(time.perf_counter() - t0) if ok else None
-                    errors += 0 if ok else 1
+                    if outcome == "ok":
+                        lat.append(time.perf_counter() - t0)
+                    errors += outcome == "error"
+                    rejected += outcome == "rejected"
 
         warm = time.monotonic() + min(1.0, duration / 3)
         await asyncio.gather(*[worker(warm, False) for _ in range(clients)])
@@ -186,6 +193,7 @@ async def _cell(transport: str, http_url: str, grpc_target: str, png: bytes, met
         "p50_ms": float(np.percentile(lat, 50) * 1e3) if n else float("nan"),
         "p99_ms": float(np.percentile(lat, 99) * 1e3) if n else float("nan"),
         "errors": errors,
+        "rejected": rejected,
         "model_busy": (after[0] - before[0]) / elapsed,  # share of wall time inside encode + decode
         "mean_batch": (after[2] - before[2]) / max(after[1] - before[1], 1),
         "client_cpu_cores": client_cpu,
@@ -366,6 +374,44 @@ def _stop(proc: subprocess.Popen) -> None:
         proc.kill()
 
 
+_SUMMED = ("errors", "rejected", "failed")
+
+
+def _median_row(runs: list[dict]) -> dict:
+    """One row from repeated runs of a cell: the median of every number (the sum of the counts)."""
+    out = dict(runs[0])
+    for k, v in runs[0].items():
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and k not in ("clients", "max_batch", "repeat"):
+            vals = [r[k] for r in runs]
+            out[k] = sum(vals) if k in _SUMMED else float(np.median(vals))
+    return out
+
+
+def _cells_table(rows: list[dict]) -> list[dict]:
+    """Repeated runs of each (transport, batching, clients) cell -> one median row each, in first-run order,
+    with ``served_over_around``: the median over runs of crops/s over the offline figure around that run."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["transport"], r["batching"], r["clients"]), []).append(r)
+    table = []
+    for runs in groups.values():
+        row = _median_row(runs)
+        row["served_over_around"] = float(np.median([r["crops_per_s"] / r["offline_around_cell"] for r in runs]))
+        row["runs"] = len(runs)
+        table.append(row)
+    return table
+
+
+def _overload_vs_16(o: dict, table: list[dict]) -> str:
+    """The overload goodput against the 16-client REST cell (batching on), each over its own offline figure."""
+    ref = [r for r in table if r["transport"] == "rest" and r["batching"] == "on" and r["clients"] == 16]
+    if not ref or "runs" not in o:
+        return ""
+    mine = float(np.median([r["goodput_crops_per_s"] / r["offline_around"] for r in o["runs"]]))
+    return (f"; goodput / offline around {100 * mine:.0f}% against {100 * ref[0]['served_over_around']:.0f}% for "
+            f"16 REST clients: {mine / ref[0]['served_over_around']:.2f}x (raw {o['goodput_crops_per_s'] / ref[0]['crops_per_s']:.2f}x)")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", type=Path, help="default: a random-weight cpu-preset checkpoint")
@@ -385,6 +431,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="the overload row: clients retrying at once on 429 (0 = skip)")
     p.add_argument("--overload-queue", type=int, default=64, help="server --max-queue in the overload row")
     p.add_argument("--stream-frames", type=int, default=500, help="frames of the stream row (0 = skip)")
+    p.add_argument("--repeat", type=int, default=1,
+                   help="measure every served cell (and the overload row) this many times, interleaved, each between "
+                        "two offline runs of the served layout; the table shows medians")
     p.add_argument("--json", type=Path, help="also write the rows as JSON")
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["--offline-only"]:
@@ -416,14 +465,18 @@ def main(argv: list[str] | None = None) -> int:
         proc, url, target = _start_server(ckpt, batch, delay, layout_flags, args.device)
         try:
             meta = _fit_objects(meta, url)
-            for transport in args.transports:
-                for c in args.concurrency:
-                    here = _offline(ckpt, batch, *layout, min(seconds, 3.0), args.device)
-                    offline_runs[batch].append(here)
-                    r = asyncio.run(_cell(transport, url, target, png, meta, c, args.duration))
-                    rows.append({"transport": transport, "batching": mode, "max_batch": batch, "clients": c, **r,
-                                 "offline_before_cell": here})
-                    print(f"  {transport} batching={mode} clients={c}: {r['crops_per_s']:.1f} crops/s", file=sys.stderr)
+            for rep in range(args.repeat):
+                for transport in args.transports:
+                    for c in args.concurrency:
+                        before = _offline(ckpt, batch, *layout, min(seconds, 3.0), args.device)
+                        r = asyncio.run(_cell(transport, url, target, png, meta, c, args.duration))
+                        after = _offline(ckpt, batch, *layout, min(seconds, 3.0), args.device)
+                        offline_runs[batch] += [before, after]
+                        rows.append({"transport": transport, "batching": mode, "max_batch": batch, "clients": c,
+                                     "repeat": rep, **r, "offline_around_cell": (before + after) / 2})
+                        print(f"  {transport} batching={mode} clients={c} run {rep + 1}/{args.repeat}: "
+                              f"{r['crops_per_s']:.1f} crops/s (offline {before:.1f} before, {after:.1f} after)",
+                              file=sys.stderr)
         finally:
             _stop(proc)
         offline_runs[batch] += ceil()
@@ -437,9 +490,17 @@ def main(argv: list[str] | None = None) -> int:
         try:
             meta = _fit_objects(meta, url)
             if args.overload_clients:
-                extra["overload"] = asyncio.run(_overload(url, png, meta, args.overload_clients, args.duration))
-                print(f"  overload {args.overload_clients} clients: "
-                      f"{extra['overload']['goodput_crops_per_s']:.1f} crops/s goodput", file=sys.stderr)
+                runs = []
+                for rep in range(args.repeat):
+                    before = _offline(ckpt, args.max_batch_size, *layout, 3.0, args.device)
+                    o = asyncio.run(_overload(url, png, meta, args.overload_clients, args.duration))
+                    after = _offline(ckpt, args.max_batch_size, *layout, 3.0, args.device)
+                    runs.append({**o, "offline_around": (before + after) / 2})
+                    print(f"  overload {args.overload_clients} clients run {rep + 1}/{args.repeat}: "
+                          f"{o['goodput_crops_per_s']:.1f} crops/s goodput (offline {before:.1f} before, "
+                          f"{after:.1f} after)", file=sys.stderr)
+                extra["overload"] = _median_row(runs)
+                extra["overload"]["runs"] = runs
             if args.stream_frames:
                 extra["stream"] = asyncio.run(_stream(target, png, meta, args.stream_frames, proc.pid))
         finally:
@@ -449,25 +510,30 @@ def main(argv: list[str] | None = None) -> int:
           f"server: {layout[0]} model worker(s) x {layout[1]} torch thread(s); offline ceiling layouts (workers x "
           f"threads): {', '.join(f'{w} x {t}' for w, t in ceiling_layouts)}; "
           f"{args.detections} crops/request; {args.duration:g} s per cell; checkpoint {Path(ckpt).name}; offline "
-          "crops/s (the ceiling layouts before, the served layout before each cell, the ceiling layouts after): "
+          "crops/s (the ceiling layouts before, the served layout before and after each cell, the ceiling layouts after): "
           + ", ".join(f"batch {b}: {' / '.join(f'{v:.1f}' for v in runs)}" for b, runs in offline_runs.items())
           + " (the ceiling column is the highest)\n")
-    print("| transport | batching | clients | req/s | crops/s | p50 ms | p99 ms | errors | mean batch | model busy "
-          "| generator CPU | offline crops/s (batch) | served / offline | offline just before | served / that |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
-    for r in rows:
+    table = _cells_table(rows)
+    if args.repeat > 1:
+        print(f"Each cell ran {args.repeat} times, interleaved; the figures are medians over the runs (errors and "
+              "rejected: totals), \"served / around\" the median of each run's crops/s over the mean of the served "
+              "layout's offline figure right before and right after it.\n")
+    print("| transport | batching | clients | req/s | crops/s | p50 ms | p99 ms | errors | rejected | mean batch | "
+          "model busy | generator CPU | offline crops/s (batch) | served / offline | offline around | served / around |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for r in table:
         print(f"| {r['transport']} | {r['batching']} (max {r['max_batch']}) | {r['clients']} | {r['requests_per_s']:.1f} | "
-              f"{r['crops_per_s']:.1f} | {r['p50_ms']:.1f} | {r['p99_ms']:.1f} | {r['errors']} | "
+              f"{r['crops_per_s']:.1f} | {r['p50_ms']:.1f} | {r['p99_ms']:.1f} | {r['errors']} | {r['rejected']} | "
               f"{r['mean_batch']:.1f} | {100 * r['model_busy']:.0f}% | {r['client_cpu_cores']:.2f} cores | "
               f"{r['offline_crops_per_s']:.1f} ({r['max_batch']}) | {100 * r['crops_per_s'] / r['offline_crops_per_s']:.0f}% | "
-              f"{r['offline_before_cell']:.1f} | {100 * r['crops_per_s'] / r['offline_before_cell']:.0f}% |")
+              f"{r['offline_around_cell']:.1f} | {100 * r['served_over_around']:.0f}% |")
     if "overload" in extra:
         o = extra["overload"]
         print(f"\noverload (REST, {o['clients']} clients retrying at once on 429, --max-queue {args.overload_queue}): "
               f"goodput {o['goodput_crops_per_s']:.1f} crops/s, {o['answered_per_s']:.1f} answered/s, "
               f"{o['rejected_per_s']:.1f} rejected/s, p50 {o['p50_ms']:.1f} ms, p99 {o['p99_ms']:.1f} ms, "
               f"{o['failed']} failed; mean batch {o['mean_batch']:.1f}, model busy {100 * o['model_busy']:.0f}%, "
-              f"generator CPU {o['client_cpu_cores']:.2f} cores")
+              f"generator CPU {o['client_cpu_cores']:.2f} cores" + _overload_vs_16(o, table))
     if "stream" in extra:
         st = extra["stream"]
         print(f"\nstream (gRPC, {st['frames']} frames in order): {st['frames_per_s']:.1f} frames/s, "
@@ -475,7 +541,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{st['rss_start_mb']:.0f} MB at the start, {st['rss_end_mb']:.0f} MB at the end; after every tenth: "
               + ", ".join(f"{mb:.0f}" for _, mb in st["rss_samples_mb"]) + " MB")
     if args.json:
-        args.json.write_text(json.dumps({"rows": rows, "offline_crops_per_s": offline, **extra}, indent=1))
+        args.json.write_text(json.dumps({"rows": table, "runs": rows, "offline_crops_per_s": offline, **extra}, indent=1))
     return 0
 
 

@@ -29,6 +29,17 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
     return _quat_to_matrix(q)
 
 
+def upright_rotation(rng: np.random.Generator, max_tilt_deg: float) -> np.ndarray:
+    """Model +z within ``max_tilt_deg`` of world +z (uniform tilt angle and axis), uniform yaw."""
+    yaw = rng.uniform(0, 2 * np.pi)
+    tilt, axis_angle = math.radians(rng.uniform(0, max_tilt_deg)), rng.uniform(0, 2 * np.pi)
+    a = np.array([math.cos(axis_angle), math.sin(axis_angle), 0.0])
+    A = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    T = np.eye(3) + math.sin(tilt) * A + (1 - math.cos(tilt)) * A @ A  # Rodrigues
+    c, s = math.cos(yaw), math.sin(yaw)
+    return T @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
 def _quat_to_matrix(q: Sequence[float]) -> np.ndarray:
     x, y, z, w = q
     return np.array([
@@ -72,12 +83,15 @@ def hull_points(vertices: np.ndarray, max_points: int = 256) -> np.ndarray:
 
 def drop_objects(vertex_sets: Sequence[np.ndarray], rng: np.random.Generator, spread: float = 150.0,
                  gap: float = 10.0, max_seconds: float = 3.0, densities: Sequence[float] | None = None,
-                 friction_range: tuple[float, float] = (0.4, 0.9)) -> list[np.ndarray]:
+                 friction_range: tuple[float, float] = (0.4, 0.9), upright: Sequence[bool] | None = None,
+                 max_tilt_deg: float = 10.0) -> list[np.ndarray]:
     """Drop bodies (model-frame vertex arrays, mm) onto the plane z = 0; -> model->world 4x4 poses (mm).
 
-    Bodies start at random orientations, xy uniform in a disc of radius ``spread`` (mm) and stacked in
-    height (each one ``gap`` mm above the previous body's bounding sphere), then fall until everything
-    rests (or ``max_seconds`` simulated). ``densities`` in g/cm^3 (default 1).
+    Bodies start at random orientations (those with ``upright[i]`` True: model +z up, random yaw, tilted
+    by at most ``max_tilt_deg``), xy uniform in a disc of radius ``spread`` (mm) and stacked in height
+    (each one ``gap`` mm above the previous body's bounding sphere), then fall until everything rests (or
+    ``max_seconds`` simulated); an upright body that cannot stand falls over. ``densities`` in g/cm^3
+    (default 1).
     """
     import pybullet as pb
 
@@ -120,7 +134,8 @@ def drop_objects(vertex_sets: Sequence[np.ndarray], rng: np.random.Generator, sp
                     best = (x, y, z)
             pos = list(best)
             placed.append((*best, radius))
-            quat = _matrix_to_quat(random_rotation(rng))
+            R0 = upright_rotation(rng, max_tilt_deg) if upright is not None and upright[i] else random_rotation(rng)
+            quat = _matrix_to_quat(R0)
             body = pb.createMultiBody(mass, shape, basePosition=pos, baseOrientation=quat, physicsClientId=cid)
             pb.changeDynamics(body, -1, lateralFriction=float(rng.uniform(*friction_range)),
                               rollingFriction=0.002, spinningFriction=0.002, restitution=0.05,

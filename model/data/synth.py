@@ -15,7 +15,10 @@ A scene is one physics drop: a random subset of the target objects plus random d
 primitives fall onto a textured table (pybullet), with textured walls around and a background image
 behind. With ``--backgrounds DIR`` (photographs, e.g. from ``scripts/collect_backgrounds.sh``) each of
 these textures (background, table, walls, distractor colours) is a random crop of a photo with
-probability ``--photo-fraction`` (default 0.5) and procedural otherwise; without it all are procedural. Each image of the scene is a new camera (distance, elevation 0-89 deg, any
+probability ``--photo-fraction`` (default 0.5) and procedural otherwise; without it all are procedural.
+A target starts its fall standing upright (model +z up, random yaw) with probability ``--upright-fraction``
+(default 0.5; BOP models such as LM-O's are scanned standing on their base), else at a random
+orientation. Each image of the scene is a new camera (distance, elevation 0-89 deg, any
 azimuth, look-at the target cluster with a small offset, in-plane roll), new lights (ambient + 1-4
 directional, warm/cool tints, specular) and a new sensor response (see ``synth_sensor``). Shading is
 in linear light (8-bit colours linearised in the shader); the sensor model applies auto exposure and
@@ -115,6 +118,7 @@ class SynthConfig:
     min_visib_target: float = 0.1  # test_targets_bop19.json lists instances at least this visible
     backgrounds: str | None = None  # folder of photographs for backgrounds / textures (None: procedural)
     photo_fraction: float = 0.5     # share of textures that are photo crops when ``backgrounds`` is set
+    upright_fraction: float = 0.5   # share of targets dropped standing upright (model +z up), the rest tumbling
 
     def __post_init__(self) -> None:
         if self.scenes < 1 or self.images_per_scene < 1:
@@ -125,6 +129,8 @@ class SynthConfig:
             raise ValueError("depth_scale must be > 0")
         if not 0.0 <= self.photo_fraction <= 1.0:
             raise ValueError("photo_fraction must be in [0, 1]")
+        if not 0.0 <= self.upright_fraction <= 1.0:
+            raise ValueError("upright_fraction must be in [0, 1]")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -216,7 +222,7 @@ def render_scene(cfg: SynthConfig, scene_id: int) -> dict:
     ren, meshes = _state(cfg)
     rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, scene_id]))
     scene = build_scene(rng, ren, meshes, cfg.targets_range, cfg.distractors_range, _STATE["photos"],
-                        cfg.photo_fraction)
+                        cfg.photo_fraction, cfg.upright_fraction)
     sdir = Path(cfg.out) / f"{scene_id:06d}"
     for sub in ("rgb", "depth", "mask", "mask_visib"):
         (sdir / sub).mkdir(parents=True, exist_ok=True)
@@ -355,6 +361,9 @@ def _parser() -> argparse.ArgumentParser:
                         "textures (scripts/collect_backgrounds.sh makes one); default: procedural only")
     p.add_argument("--photo-fraction", type=float, default=0.5,
                    help="share of those textures taken from --backgrounds (default 0.5, rest procedural)")
+    p.add_argument("--upright-fraction", type=float, default=0.5,
+                   help="share of targets dropped standing upright (model +z up, random yaw, tilt <= 10 deg; one "
+                        "that cannot stand falls over), the rest from random orientations (default 0.5)")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -372,7 +381,7 @@ def main(argv: list[str] | None = None) -> int:
                           images_per_scene=args.images_per_scene, seed=args.seed, scene_offset=args.scene_offset,
                           camera=cam, depth_scale=args.depth_scale, ssaa=args.ssaa, rgb_ext=args.rgb_format,
                           backgrounds=str(Path(args.backgrounds).resolve()) if args.backgrounds else None,
-                          photo_fraction=args.photo_fraction)
+                          photo_fraction=args.photo_fraction, upright_fraction=args.upright_fraction)
         if cfg.backgrounds:
             PhotoSource(cfg.backgrounds)  # fail early, in the parent
         if cfg.models != "procedural":
