@@ -344,3 +344,29 @@ def test_physics_drop_rests_on_table_deterministically():
         assert -2.0 < w[:, 2].min() < 150.0  # on the table (or on another object), not through it
     lowest = sorted(float((v @ T[:3, :3].T + T[:3, 3])[:, 2].min()) for T, v in zip(a, vs))
     assert lowest[len(lowest) // 2] < 3.0  # most of them touch the table
+
+
+def test_upright_drop_stands_on_its_base():
+    """An upright start keeps a box that can stand on its base standing (model +z within the start tilt
+    of world +z) and a tumbling start of the same box does not always end so; the tilt is bounded."""
+    from crt6d.model.data.physics import drop_objects, upright_rotation
+
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        R = upright_rotation(rng, 10.0)
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
+        assert np.degrees(np.arccos(np.clip(R[2, 2], -1, 1))) <= 10.0 + 1e-9
+    # a 60 x 50 x 90 mm box (tipping angle 18 deg and more): corners of the box as its vertices
+    box = np.array([[x, y, z] for x in (-30, 30) for y in (-25, 25) for z in (-45, 45)], float)
+    cos_up = []
+    for seed in range(6):
+        (up,) = drop_objects([box], np.random.default_rng(seed), spread=10.0, upright=[True])
+        (free,) = drop_objects([box], np.random.default_rng(seed), spread=10.0, upright=[False])
+        assert up[2, 2] > np.cos(np.radians(12.0))  # still standing on its base
+        cos_up.append(free[2, 2])
+    assert min(cos_up) < 0.9  # from random orientations it lands on other faces too
+
+
+def test_synth_config_rejects_bad_upright_fraction(tmp_path):
+    with pytest.raises(ValueError, match="upright_fraction"):
+        SynthConfig(out=str(tmp_path), upright_fraction=1.5)
