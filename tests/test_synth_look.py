@@ -145,8 +145,8 @@ def test_training_background_from_photos(tmp_path):
 def test_default_renders_cover_real_dev(lmo_dir, tmp_path):
     """Each real-dev crop statistic's median lies inside the renders' IQR for a small default LM-O
     render set (no photo folder: procedural textures only). The dark fraction (real-dev 3 %) is only
-    bounded here: procedural-only sets keep a dark tail (13-19 % on 32 images; the first recipe had
-    36-41 %); with photo textures (``--backgrounds``) it was 5-9 %, within the 10-point criterion."""
+    bounded here: procedural-only sets keep a dark tail (13-20 % on 32 images; the first recipe had
+    36-41 %), and so do photo-textured ones (``--backgrounds``: 8-18 %)."""
     pytest.importorskip("moderngl")
     pytest.importorskip("pybullet")
     from test_synth import _egl_or_skip

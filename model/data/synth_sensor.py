@@ -56,10 +56,10 @@ class SensorParams:
             gamma=float(rng.uniform(1.9, 2.6)),
             black=float(rng.uniform(0.01, 0.06)),
             white=float(rng.uniform(0.88, 1.0)),
-            saturation=float(rng.uniform(0.75, 1.3)),
+            saturation=float(rng.uniform(0.65, 1.25)),
             jpeg_quality=int(rng.integers(60, 96)) if rng.random() < 0.5 else 0,
             auto_exposure=float(rng.uniform(0.11, 0.28)),
-            contrast=float(rng.uniform(1.1, 1.5)),
+            contrast=float(rng.uniform(1.25, 1.9)),
         )
 
 
