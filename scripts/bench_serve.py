@@ -374,6 +374,14 @@ def _stop(proc: subprocess.Popen) -> None:
         proc.kill()
 
 
+def _between_offline(run, checkpoint: Path, batch: int, layout: tuple[int, int], seconds: float,
+                     device: str) -> tuple[float, dict, float]:
+    """``run()`` between two offline runs of the served ``layout``: (crops/s before, its result, after)."""
+    before = _offline(checkpoint, batch, *layout, seconds, device)
+    result = run()
+    return before, result, _offline(checkpoint, batch, *layout, seconds, device)
+
+
 _SUMMED = ("errors", "rejected", "failed")
 
 
@@ -468,9 +476,9 @@ def main(argv: list[str] | None = None) -> int:
             for rep in range(args.repeat):
                 for transport in args.transports:
                     for c in args.concurrency:
-                        before = _offline(ckpt, batch, *layout, min(seconds, 3.0), args.device)
-                        r = asyncio.run(_cell(transport, url, target, png, meta, c, args.duration))
-                        after = _offline(ckpt, batch, *layout, min(seconds, 3.0), args.device)
+                        before, r, after = _between_offline(
+                            lambda: asyncio.run(_cell(transport, url, target, png, meta, c, args.duration)),
+                            ckpt, batch, layout, min(seconds, 3.0), args.device)
                         offline_runs[batch] += [before, after]
                         rows.append({"transport": transport, "batching": mode, "max_batch": batch, "clients": c,
                                      "repeat": rep, **r, "offline_around_cell": (before + after) / 2})
@@ -492,9 +500,9 @@ def main(argv: list[str] | None = None) -> int:
             if args.overload_clients:
                 runs = []
                 for rep in range(args.repeat):
-                    before = _offline(ckpt, args.max_batch_size, *layout, 3.0, args.device)
-                    o = asyncio.run(_overload(url, png, meta, args.overload_clients, args.duration))
-                    after = _offline(ckpt, args.max_batch_size, *layout, 3.0, args.device)
+                    before, o, after = _between_offline(
+                        lambda: asyncio.run(_overload(url, png, meta, args.overload_clients, args.duration)),
+                        ckpt, args.max_batch_size, layout, 3.0, args.device)
                     runs.append({**o, "offline_around": (before + after) / 2})
                     print(f"  overload {args.overload_clients} clients run {rep + 1}/{args.repeat}: "
                           f"{o['goodput_crops_per_s']:.1f} crops/s goodput (offline {before:.1f} before, "

@@ -17,7 +17,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["drop_objects", "hull_points", "random_rotation"]
+from crt6d.model.symmetry import axis_angle_matrix
+
+__all__ = ["drop_objects", "hull_points", "random_rotation", "upright_rotation"]
 
 _MM = 1e-3  # mm -> m
 
@@ -33,11 +35,8 @@ def upright_rotation(rng: np.random.Generator, max_tilt_deg: float) -> np.ndarra
     """Model +z within ``max_tilt_deg`` of world +z (uniform tilt angle and axis), uniform yaw."""
     yaw = rng.uniform(0, 2 * np.pi)
     tilt, axis_angle = math.radians(rng.uniform(0, max_tilt_deg)), rng.uniform(0, 2 * np.pi)
-    a = np.array([math.cos(axis_angle), math.sin(axis_angle), 0.0])
-    A = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    T = np.eye(3) + math.sin(tilt) * A + (1 - math.cos(tilt)) * A @ A  # Rodrigues
-    c, s = math.cos(yaw), math.sin(yaw)
-    return T @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    tilt_axis = (math.cos(axis_angle), math.sin(axis_angle), 0.0)
+    return axis_angle_matrix(tilt_axis, tilt) @ axis_angle_matrix((0.0, 0.0, 1.0), yaw)
 
 
 def _quat_to_matrix(q: Sequence[float]) -> np.ndarray:
