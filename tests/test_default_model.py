@@ -13,11 +13,12 @@ LMO_IDS = [1, 5, 6, 8, 9, 10, 11, 12]
 # move a little between machines. Reference points: a random-weight model scored an AUC of ADD(-S) of
 # 10.8% and ADD(-S)@0.1d 3.1% on an earlier 6-image set; the 3e-mean bundle scores 43.5% and 13.5% here
 # (7 of 52; measured 2026-12-18 with upright drops). The floors sit between the two, with room for a
-# few targets of numeric noise: the AUC must be almost 3x random, and ADD(-S)@0.1d of 7.5% needs at
-# least 4 of the 52 targets. Raise both when a better model is bundled; its accuracy on the full test
+# few targets of numeric noise. The upright fine-tune bundled on 2026-12-21 scores 44.7% and 15.4%
+# (8 of 52); the floors sit three targets and a few points under it: ADD(-S)@0.1d of 9.5% needs at
+# least 5 of the 52 targets. Raise both when a better model is bundled; its accuracy on the full test
 # splits is in docs/training.md.
-AUC_FLOOR = 30.0
-ADD_S_FLOOR = 7.5
+AUC_FLOOR = 38.0
+ADD_S_FLOOR = 9.5
 
 
 @pytest.fixture(scope="module")
@@ -53,3 +54,29 @@ def test_bundled_model_accuracy_on_fresh_renders(bundled, lmo_dir, tmp_path):
     assert final["n"] >= 40
     assert final["auc_add_s_10cm"] >= AUC_FLOOR, final
     assert final["add_s_0.1d"] >= ADD_S_FLOOR, final
+
+
+# Real photos: the 10 real-dev LM-O photos (75 targets, ground-truth boxes), scored at the final
+# iteration at the served precision (bf16 on processors with AMX, fp32 elsewhere). One target is 1.33
+# points of ADD(-S)@0.1d; the floors sit two targets and a few AUC points under the bundle's figures
+# (docs/training.md), so a model that no longer finds the objects in photos fails here even when it
+# still scores on renders.
+REAL_AUC_FLOOR = 30.0  # bundled model: 34.6 (the 3e mean before it: 24.9)
+REAL_ADD_S_FLOOR = 1.3  # bundled model: 4.0, 3 targets of 75 (the 3e mean: 5.3)
+
+
+@pytest.mark.slow
+def test_bundled_model_accuracy_on_real_photos(bundled, lmo_dir, tmp_path):
+    from crt6d.model.eval.run import main as eval_main
+
+    if not (lmo_dir / "real-dev" / "test_targets_bop19.json").exists():
+        pytest.skip("real-dev photos not present")
+    summary = tmp_path / "summary.json"
+    assert eval_main(["--checkpoint", str(bundled), "--data", str(lmo_dir), "--split", "real-dev",
+                      "--no-progress", "--out", str(tmp_path / "crt6d_lmo-test.csv"),
+                      "--summary", str(summary)]) == 0
+    it = json.loads(summary.read_text())["iterations"]
+    final = it[str(max(int(k) for k in it))]["overall"]
+    assert final["n"] == 75
+    assert final["auc_add_s_10cm"] >= REAL_AUC_FLOOR, final
+    assert final["add_s_0.1d"] >= REAL_ADD_S_FLOOR, final
