@@ -10,7 +10,6 @@ typed storage classes are accepted; any other global is refused."""
 from __future__ import annotations
 
 import collections
-import io
 import pickle
 from pathlib import Path
 
@@ -21,11 +20,6 @@ _DTYPES = {"FloatStorage": torch.float32, "DoubleStorage": torch.float64, "HalfS
            "BFloat16Storage": torch.bfloat16, "LongStorage": torch.int64, "IntStorage": torch.int32,
            "ShortStorage": torch.int16, "CharStorage": torch.int8, "ByteStorage": torch.uint8,
            "BoolStorage": torch.bool}
-
-
-class _Storage:
-    def __init__(self, dtype: torch.dtype) -> None:
-        self.dtype = dtype
 
 
 class _Pending:

@@ -38,19 +38,25 @@ def test_bundled_checkpoint_loads(bundled):
     assert [len(s) > 1 for s in loaded.objects.symmetries] == [False] * 5 + [True, True, False]
 
 
+def _final_iteration(checkpoint, tmp_path, data_args, csv_name) -> dict:
+    """``crt6d eval`` of the checkpoint; the overall scores of its last refinement iteration."""
+    from crt6d.model.eval.run import main as eval_main
+
+    summary = tmp_path / "summary.json"
+    assert eval_main(["--checkpoint", str(checkpoint), *data_args, "--no-progress",
+                      "--out", str(tmp_path / csv_name), "--summary", str(summary)]) == 0
+    it = json.loads(summary.read_text())["iterations"]
+    return it[str(max(int(k) for k in it))]["overall"]
+
+
 @pytest.mark.slow
 def test_bundled_model_accuracy_on_fresh_renders(bundled, lmo_dir, tmp_path):
     from crt6d.model.data.synth import main as synth_main
-    from crt6d.model.eval.run import main as eval_main
 
     data = tmp_path / "renders"
     assert synth_main(["--models", str(lmo_dir / "models"), "--out", str(data), "--scenes", "3",
                        "--images-per-scene", "4", "--seed", "424242", "--workers", "1", "--no-progress"]) == 0
-    summary = tmp_path / "summary.json"
-    assert eval_main(["--checkpoint", str(bundled), "--data", str(data), "--no-vsd", "--no-progress",
-                      "--out", str(tmp_path / "crt6d_lmosynth-test.csv"), "--summary", str(summary)]) == 0
-    it = json.loads(summary.read_text())["iterations"]
-    final = it[str(max(int(k) for k in it))]["overall"]
+    final = _final_iteration(bundled, tmp_path, ["--data", str(data), "--no-vsd"], "crt6d_lmosynth-test.csv")
     assert final["n"] >= 40
     assert final["auc_add_s_10cm"] >= AUC_FLOOR, final
     assert final["add_s_0.1d"] >= ADD_S_FLOOR, final
@@ -67,16 +73,9 @@ REAL_ADD_S_FLOOR = 1.3  # bundled model: 4.0, 3 targets of 75 (the 3e mean: 5.3)
 
 @pytest.mark.slow
 def test_bundled_model_accuracy_on_real_photos(bundled, lmo_dir, tmp_path):
-    from crt6d.model.eval.run import main as eval_main
-
     if not (lmo_dir / "real-dev" / "test_targets_bop19.json").exists():
         pytest.skip("real-dev photos not present")
-    summary = tmp_path / "summary.json"
-    assert eval_main(["--checkpoint", str(bundled), "--data", str(lmo_dir), "--split", "real-dev",
-                      "--no-progress", "--out", str(tmp_path / "crt6d_lmo-test.csv"),
-                      "--summary", str(summary)]) == 0
-    it = json.loads(summary.read_text())["iterations"]
-    final = it[str(max(int(k) for k in it))]["overall"]
+    final = _final_iteration(bundled, tmp_path, ["--data", str(lmo_dir), "--split", "real-dev"], "crt6d_lmo-test.csv")
     assert final["n"] == 75
     assert final["auc_add_s_10cm"] >= REAL_AUC_FLOOR, final
     assert final["add_s_0.1d"] >= REAL_ADD_S_FLOOR, final
