@@ -14,11 +14,12 @@ LMO_IDS = [1, 5, 6, 8, 9, 10, 11, 12]
 # 10.8% and ADD(-S)@0.1d 3.1% on an earlier 6-image set; the 3e-mean bundle scores 43.5% and 13.5% here
 # (7 of 52; measured 2026-12-18 with upright drops). The floors sit between the two, with room for a
 # few targets of numeric noise. The upright fine-tune bundled on 2026-12-21 scores 44.7% and 15.4%
-# (8 of 52); the floors sit three targets and a few points under it: ADD(-S)@0.1d of 9.5% needs at
-# least 5 of the 52 targets. Raise both when a better model is bundled; its accuracy on the full test
-# splits is in docs/training.md.
+# (8 of 52). The model bundled on 2026-12-22 is better on the two larger render sets and on real
+# photos but scores 42.0% and 9.6% (5 of 52) here; the floors sit two targets and four points under it:
+# ADD(-S)@0.1d of 5.5% needs at least 3 of the 52 targets. Raise both when a better model is bundled;
+# its accuracy on the full test splits is in docs/training.md.
 AUC_FLOOR = 38.0
-ADD_S_FLOOR = 9.5
+ADD_S_FLOOR = 5.5
 
 
 @pytest.fixture(scope="module")
@@ -64,11 +65,11 @@ def test_bundled_model_accuracy_on_fresh_renders(bundled, lmo_dir, tmp_path):
 
 # Real photos: the 10 real-dev LM-O photos (75 targets, ground-truth boxes), scored at the final
 # iteration at the served precision (bf16 on processors with AMX, fp32 elsewhere). One target is 1.33
-# points of ADD(-S)@0.1d; the floors sit two targets and a few AUC points under the bundle's figures
+# points of ADD(-S)@0.1d; the floors sit three targets and four AUC points under the bundle's figures
 # (docs/training.md), so a model that no longer finds the objects in photos fails here even when it
 # still scores on renders.
-REAL_AUC_FLOOR = 30.0  # bundled model: 34.6 (the 3e mean before it: 24.9)
-REAL_ADD_S_FLOOR = 1.3  # bundled model: 4.0, 3 targets of 75 (the 3e mean: 5.3)
+REAL_AUC_FLOOR = 32.0  # bundled model: 36.4 (the model before it: 34.6)
+REAL_ADD_S_FLOOR = 4.0  # bundled model: 8.0, 6 targets of 75 (the model before it: 4.0)
 
 
 @pytest.mark.slow
