@@ -11,13 +11,10 @@ LMO_IDS = [1, 5, 6, 8, 9, 10, 11, 12]
 # 424242, 3 scenes of 4, ground-truth boxes, 52 targets on an AMD EPYC), scored at the final refinement
 # iteration. A seed reproduces the renders only on the same machine and renderer version, so the numbers
 # move a little between machines. Reference points: a random-weight model scored an AUC of ADD(-S) of
-# 10.8% and ADD(-S)@0.1d 3.1% on an earlier 6-image set; the 3e-mean bundle scores 43.5% and 13.5% here
-# (7 of 52; measured 2026-12-18 with upright drops). The floors sit between the two, with room for a
-# few targets of numeric noise. The upright fine-tune bundled on 2026-12-21 scores 44.7% and 15.4%
-# (8 of 52). The model bundled on 2026-12-22 is better on the two larger render sets and on real
-# photos but scores 42.0% and 9.6% (5 of 52) here; the floors sit two targets and four points under it:
-# ADD(-S)@0.1d of 5.5% needs at least 3 of the 52 targets. Raise both when a better model is bundled;
-# its accuracy on the full test splits is in docs/training.md.
+# 10.8% and ADD(-S)@0.1d 3.1% on an earlier 6-image set; the bundled model scores 42.0% and 9.6% (5 of
+# 52) here. The floors sit two targets and four points under it: ADD(-S)@0.1d of 5.5% needs at least 3
+# of the 52 targets. Raise both when a better model is bundled; its accuracy on the full test splits,
+# and that of the models before it, is in docs/training.md.
 AUC_FLOOR = 38.0
 ADD_S_FLOOR = 5.5
 
