@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -89,6 +90,25 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> Loa
     model.to(device).eval()
     extra = json.loads(meta.get("extra", "{}"))
     return Loaded(model=model, config=config, objects=objects, meta={"format": meta["crt6d_format"], **extra})
+
+
+_LATER_REFINER = re.compile(r"^refiners\.([1-9][0-9]*)\.")
+
+
+def first_refiner_only(state: dict) -> dict:
+    """A state dict without the refiners after the first (``refiners.1.*``, ...): the weights a model with
+    ``share_refiners`` takes from one with a refiner per iteration."""
+    return {k: v for k, v in state.items() if not _LATER_REFINER.match(k)}
+
+
+def tie_refiners(loaded: Loaded, restart_query: bool = True) -> Loaded:
+    """The same network with refiner 1 run at every iteration (``share_refiners``; ``restart_query``: each
+    iteration starts from the initial queries). Refiners 2..N of ``loaded`` are dropped."""
+    config = loaded.config.with_overrides(share_refiners=True, restart_query=restart_query)
+    model = build_model(config, loaded.objects)
+    model.load_state_dict(first_refiner_only(loaded.model.state_dict()), strict=True)
+    model.to(next(loaded.model.parameters()).device).eval()
+    return Loaded(model=model, config=config, objects=loaded.objects, meta=dict(loaded.meta))
 
 
 def make_random_checkpoint(path: str | Path, preset: str = "cpu", objects: ObjectSet | None = None,

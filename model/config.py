@@ -27,7 +27,12 @@ class ModelConfig(BaseModel):
     d_model: int = Field(256, ge=32)
     ffn_dim: int = Field(1024, ge=32)
     n_keypoints: int = Field(64, ge=4, le=512)
-    n_refiners: int = Field(3, ge=0, le=8)
+    n_refiners: int = Field(3, ge=0, le=8, description="refinement iterations (OSKF-PT steps) after the coarse pose")
+    share_refiners: bool = Field(
+        False, description="one OSKF-PT whose weights every iteration uses, instead of one per iteration")
+    restart_query: bool = Field(
+        False, description="every iteration starts from the initial keypoint queries instead of the previous "
+                           "iteration's output queries (only the pose carries over)")
     n_heads: int = Field(8, ge=1)
     n_points: int = Field(4, ge=1)
     n_levels: int = Field(4, ge=1, le=4)

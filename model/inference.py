@@ -167,7 +167,7 @@ class InferenceCore:
         self.model = model.to(memory_format=torch.channels_last) if channels_last else model
         self.objects = objects
         self.input_size = int(model.input_size)
-        self.n_refiners = len(model.refiners)
+        self.n_refiners = model.n_iterations
         self._id_to_index = {int(o): i for i, o in enumerate(objects.obj_ids)}
         self.compile = compile
         self._encode = None if compile == "off" else compile_backbone(self.model.encode, compile)

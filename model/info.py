@@ -74,8 +74,11 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(out, indent=2))
     else:
         c = out["config"]
+        shared = ""
+        if c.get("share_refiners"):
+            shared = " (one shared refiner, queries restarted)" if c.get("restart_query") else " (one shared refiner)"
         print(f"{source}: {c['backbone']} @ {c['input_size']} px, d_model {c['d_model']}, K={c['n_keypoints']}, "
-              f"{c['n_refiners']} refiners, {c['n_heads']} heads x {c['n_points']} points x {c['n_levels']} levels")
+              f"{c['n_refiners']} refinement iterations{shared}, {c['n_heads']} heads x {c['n_points']} points x {c['n_levels']} levels")
         print(f"parameters {out['parameters'] / 1e6:.2f} M (backbone {out['parameters_backbone'] / 1e6:.2f} M); "
               f"{out['gflops_per_crop']:.2f} GFLOPs per crop (backbone {out['gflops_backbone']:.2f})")
     return 0

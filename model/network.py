@@ -72,11 +72,19 @@ class CoarseHead(nn.Module):
 
 class CRT6D(nn.Module):
     def __init__(self, *, backbone: nn.Module, coarse: CoarseHead, refiners: list[OSKFPT], keypoints: torch.Tensor,
-                 diameters: torch.Tensor, input_size: int, d_model: int, detach_pose: bool = True) -> None:
+                 diameters: torch.Tensor, input_size: int, d_model: int, detach_pose: bool = True,
+                 n_iterations: int | None = None, restart_query: bool = False) -> None:
+        """``refiners``: one module per iteration, or a single one that every iteration reuses
+        (``n_iterations`` > 1). ``restart_query``: each iteration starts from the initial queries."""
         super().__init__()
         self.backbone = backbone
         self.coarse = coarse
         self.refiners = nn.ModuleList(refiners)
+        self.n_iterations = len(refiners) if n_iterations is None else int(n_iterations)
+        if len(refiners) not in (self.n_iterations, 1) or (self.n_iterations > 0 and not refiners):
+            raise ValueError(f"{len(refiners)} refiner modules for {self.n_iterations} iterations: "
+                             "give one per iteration or a single shared one")
+        self.restart_query = bool(restart_query)
         self.input_size = int(input_size)
         self.detach_pose = detach_pose
         n_obj, k, _ = keypoints.shape
@@ -100,9 +108,9 @@ class CRT6D(nn.Module):
         ``restart = (R [B,3,3], t [B,3] mm, mask [B] bool)`` (training only): iteration 0 stays the
         coarse pose, but where ``mask`` is set the cascade starts from (R, t) instead of it."""
         s = self.input_size
-        n_iter = len(self.refiners) if n_iter is None else int(n_iter)
-        if not 0 <= n_iter <= len(self.refiners):
-            raise ValueError(f"n_iter must be in [0, {len(self.refiners)}], got {n_iter}")
+        n_iter = self.n_iterations if n_iter is None else int(n_iter)
+        if not 0 <= n_iter <= self.n_iterations:
+            raise ValueError(f"n_iter must be in [0, {self.n_iterations}], got {n_iter}")
         dev = feats[0].device
         box, K = box.to(dev, torch.float32), K.to(dev, torch.float32)
         kp3d = self.keypoints[obj_idx]  # [B,K,3]
@@ -140,13 +148,15 @@ class CRT6D(nn.Module):
                 gamma = torch.where(m, G.t_to_gamma(rt, box, K, s), gamma)
                 R_allo = torch.where(m[..., None], G.ego_to_allo(rR, rt), R_allo)
             _, _, uv = pose(R_allo, gamma)
-        query = (self.query_kp.weight[None] + self.query_obj(obj_idx)[:, None]
-                 + self.query_xyz(kp3d / self.diameters[obj_idx][:, None, None])).to(feats[0].dtype)
+        query0 = (self.query_kp.weight[None] + self.query_obj(obj_idx)[:, None]
+                  + self.query_xyz(kp3d / self.diameters[obj_idx][:, None, None])).to(feats[0].dtype)
+        query = query0
         for i in range(n_iter):
             if self.detach_pose:
                 R_allo, gamma, uv = R_allo.detach(), gamma.detach(), uv.detach()
             ref = ((G.image_to_crop(uv, box, s) + 0.5) / s).clamp(-1.0, 2.0)
-            delta, query, loc, w = self.refiners[i](query, ref, feats)
+            refiner = self.refiners[i if len(self.refiners) > 1 else 0]
+            delta, query, loc, w = refiner(query0 if self.restart_query else query, ref, feats)
             delta = delta.float()
             with torch.autocast(dev.type, enabled=False):
                 R_allo = G.rot6d_to_matrix(delta[:, :6]) @ R_allo
@@ -188,7 +198,8 @@ def build_model(config: ModelConfig, objects: ObjectSet) -> CRT6D:
     coarse = CoarseHead(config.d_model, config.coarse_channels, grid, config.coarse_hidden, len(objects))
     refiners = [OSKFPT(config.d_model, config.ffn_dim, config.n_heads, config.n_levels, config.n_points, config.dropout,
                        config.head_activation)
-                for _ in range(config.n_refiners)]
+                for _ in range(min(config.n_refiners, 1) if config.share_refiners else config.n_refiners)]
     return CRT6D(backbone=backbone, coarse=coarse, refiners=refiners,
                  keypoints=torch.from_numpy(objects.keypoints), diameters=torch.from_numpy(objects.diameters),
-                 input_size=s, d_model=config.d_model, detach_pose=config.detach_pose)
+                 input_size=s, d_model=config.d_model, detach_pose=config.detach_pose,
+                 n_iterations=config.n_refiners, restart_query=config.restart_query)

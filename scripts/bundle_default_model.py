@@ -1,6 +1,6 @@
 """Bundle a trained run as the default model: model/assets/default.safetensors (bf16 weights, <= 50 MB).
 
-    python scripts/bundle_default_model.py RUN/model.safetensors [--note "..."]
+    python scripts/bundle_default_model.py RUN/model.safetensors [--note "..."] [--tie-refiners]
 
 The checkpoint keeps its config and object set; the extra metadata records where it came from.
 """
@@ -20,10 +20,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("checkpoint")
     ap.add_argument("--out", default=None, help="default: the bundled default path")
     ap.add_argument("--note", default="", help="free text stored in the metadata (e.g. the training command)")
+    ap.add_argument("--tie-refiners", action="store_true",
+                    help="keep refiner 1 only and run it at every iteration, each from the initial queries "
+                         "(share_refiners + restart_query); refiners 2..N are dropped")
     args = ap.parse_args(argv)
-    from crt6d.model.checkpoint import default_checkpoint_path, load_checkpoint, save_checkpoint
+    from crt6d.model.checkpoint import default_checkpoint_path, load_checkpoint, save_checkpoint, tie_refiners
 
     loaded = load_checkpoint(args.checkpoint)
+    if args.tie_refiners and not loaded.config.share_refiners:
+        loaded = tie_refiners(loaded)
     out = Path(args.out) if args.out else default_checkpoint_path()
     extra = {k: v for k, v in loaded.meta.items() if k != "format"}
     extra.update({"bundled_from": str(args.checkpoint), "note": args.note, "weights_dtype": "bfloat16"})

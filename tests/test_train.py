@@ -188,3 +188,28 @@ def test_freeze_trains_only_the_rest(tiny_data, tmp_path):
     with pytest.raises(SystemExit, match="nothing to train"):
         train_main(_args(tiny_data, tmp_path / "c", "--init", str(a), "--freeze", "backbone", "coarse", "refiners",
                          "query_", *common))
+
+
+@pytest.mark.slow
+def test_init_into_a_shared_refiner(tiny_data, tmp_path):
+    """--override share_refiners on a cascade init: the one refiner starts as the init's refiner 1 and
+    learns from every iteration's loss."""
+    import json
+
+    from safetensors import safe_open
+
+    common = ["--iters", "2", "--batch", "4", "--log-every", "1", "--ckpt-every", "100"]
+    assert train_main(_args(tiny_data, tmp_path / "a", "--lr", "0", *common)) == 0
+    a = tmp_path / "a" / "model.safetensors"
+    tie = '{"share_refiners": true, "restart_query": true}'
+    assert train_main(_args(tiny_data, tmp_path / "b", "--init", str(a), "--override", tie, "--lr", "0", *common)) == 0
+    wa, wb = load_file(str(a)), load_file(str(tmp_path / "b" / "model.safetensors"))
+    assert "model.refiners.2.head.3.weight" in wa and not any(k.startswith("model.refiners.1.") for k in wb)
+    assert torch.equal(wa["model.refiners.0.head.3.weight"], wb["model.refiners.0.head.3.weight"])
+    with safe_open(str(tmp_path / "b" / "model.safetensors"), "pt") as f:
+        cfg = json.loads(f.metadata()["config"])
+    assert cfg["share_refiners"] and cfg["restart_query"] and cfg["n_refiners"] == 3
+    assert train_main(_args(tiny_data, tmp_path / "c", "--init", str(a), "--override", tie, "--optim", "adamw",
+                            "--lr", "1e-3", "--refine-from-gt", "1", *common)) == 0
+    wc = load_file(str(tmp_path / "c" / "model.safetensors"))
+    assert not torch.equal(wa["model.refiners.0.head.3.weight"], wc["model.refiners.0.head.3.weight"])

@@ -171,6 +171,9 @@ class Trainer:
         if self.init is not None:  # fine-tune: weights only, fresh optimiser
             fresh = tuple(self.args.reinit or ())
             keep = {k: v for k, v in self.init.model.state_dict().items() if not k.startswith(fresh)}
+            if config.share_refiners and len(self.init.model.refiners) > 1:  # the shared refiner starts as refiner 1
+                from crt6d.model.checkpoint import first_refiner_only
+                keep = first_refiner_only(keep)
             missing, unexpected = model.load_state_dict(keep, strict=False)
             wanted = [k for k in model.state_dict() if k.startswith(fresh)]
             if unexpected or sorted(missing) != sorted(wanted):
