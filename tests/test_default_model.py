@@ -11,12 +11,12 @@ LMO_IDS = [1, 5, 6, 8, 9, 10, 11, 12]
 # 424242, 3 scenes of 4, ground-truth boxes, 52 targets on an AMD EPYC), scored at the final refinement
 # iteration. A seed reproduces the renders only on the same machine and renderer version, so the numbers
 # move a little between machines. Reference points: a random-weight model scored an AUC of ADD(-S) of
-# 10.8% and ADD(-S)@0.1d 3.1% on an earlier 6-image set; the bundled model scores 46.5% and 11.5% (6 of
-# 52) here. The floors sit two targets and four points under it: ADD(-S)@0.1d of 7.5% needs at least 4
+# 10.8% and ADD(-S)@0.1d 3.1% on an earlier 6-image set; the bundled model scores 47.5% and 17.3% (9 of
+# 52) here. The floors sit two targets and four points under it: ADD(-S)@0.1d of 13.0% needs at least 7
 # of the 52 targets. Raise both when a better model is bundled; its accuracy on the full test splits,
 # and that of the models before it, is in docs/training.md.
-AUC_FLOOR = 42.0
-ADD_S_FLOOR = 7.5
+AUC_FLOOR = 43.5
+ADD_S_FLOOR = 13.0
 
 
 @pytest.fixture(scope="module")
@@ -65,8 +65,8 @@ def test_bundled_model_accuracy_on_fresh_renders(bundled, lmo_dir, tmp_path):
 # points of ADD(-S)@0.1d; the floors sit three targets and four AUC points under the bundle's figures
 # (docs/training.md), so a model that no longer finds the objects in photos fails here even when it
 # still scores on renders.
-REAL_AUC_FLOOR = 35.0  # bundled model: 39.3 (fp32), 39.2 (bf16)
-REAL_ADD_S_FLOOR = 6.5  # bundled model: 10.7, 8 targets of 75 (fp32 and bf16)
+REAL_AUC_FLOOR = 36.0  # bundled model: 40.1 (fp32), 40.0 (bf16)
+REAL_ADD_S_FLOOR = 9.0  # bundled model: 13.3, 10 targets of 75 (fp32 and bf16)
 
 
 @pytest.mark.slow
