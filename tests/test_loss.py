@@ -55,6 +55,23 @@ def test_loss_is_l1_in_metres_and_gamma():
     assert abs(float(total) - 0.06) < 1e-6  # one iteration only: its loss is the total
 
 
+def test_gamma_weights_scale_each_position_component():
+    objs = objects()
+    R = torch.eye(3)[None]
+    g = torch.tensor([[0.1, -0.1, 0.5]])
+    est = output(R, g + torch.tensor([[0.01, -0.02, 0.03]]))
+    _, parts = PoseLoss(objs, gamma_weights=(1.0, 1.0, 4.0))(est, R, g, torch.tensor([0]), lam=0.5)
+    assert abs(float(parts["L_pos"][0]) - (0.01 + 0.02 + 4 * 0.03)) < 1e-6
+    _, parts = PoseLoss(objs, gamma_weights=(0.0, 0.0, 1.0))(est, R, g, torch.tensor([0]), lam=0.5)
+    assert abs(float(parts["L_pos"][0]) - 0.03) < 1e-6
+    try:
+        PoseLoss(objs, gamma_weights=(1.0, -1.0, 1.0))
+    except ValueError as e:
+        assert "gamma_weights" in str(e)
+    else:
+        raise AssertionError("a negative weight was accepted")
+
+
 def test_cascade_trust_drops_crops_whose_input_pose_is_far():
     objs = objects()
     B, T = 2, 4

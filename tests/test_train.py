@@ -113,6 +113,23 @@ def test_perturb_sets_the_restart_noise(tiny_data, tmp_path):
     assert hp["perturb"] == [20.0, 0.05, 0.1]
 
 
+def test_gamma_weights_weigh_the_logged_loss_and_are_stored(tiny_data, tmp_path):
+    """--gamma-weights reaches the objective (same batches at lr 0: a heavier depth term gives a larger
+    loss on every row), is stored in the run, and a --resume can change it."""
+    import json
+
+    common = ["--iters", "3", "--batch", "4", "--log-every", "1", "--ckpt-every", "100", "--lr", "0"]
+    assert train_main(_args(tiny_data, tmp_path / "a", *common)) == 0
+    assert train_main(_args(tiny_data, tmp_path / "b", *common, "--gamma-weights", "1", "1", "3",
+                            "--stop-after", "2")) == 0
+    rows_a, rows_b = _log(tmp_path / "a" / "log.csv"), _log(tmp_path / "b" / "log.csv")
+    assert all(float(b["L0"]) > float(a["L0"]) for a, b in zip(rows_a, rows_b)), (rows_a, rows_b)
+    state = tmp_path / "b" / "state.pt"
+    assert json.loads(torch.load(state, weights_only=True)["hparams"])["gamma_weights"] == [1.0, 1.0, 3.0]
+    assert train_main(_args(tiny_data, tmp_path / "b", *common, "--resume", "--gamma-weights", "1", "1", "2")) == 0
+    assert json.loads(torch.load(state, weights_only=True)["hparams"])["gamma_weights"] == [1.0, 1.0, 2.0]
+
+
 @pytest.mark.slow
 def test_cascade_trust_turned_on_at_resume(tiny_data, tmp_path):
     """--cascade-trust is stored in the run, can be switched on at --resume, and the log gains its

@@ -17,7 +17,7 @@ from crt6d.model.train.perturb import DEFAULT_NOISE
 DEFAULT_ITERS = 20000  # --iters of a new run
 
 # options a --resume may change (training only; the network and the data stay the run's)
-RESUMABLE = ("refine_from_gt", "perturb", "perturb_min_scale", "cascade_trust")
+RESUMABLE = ("refine_from_gt", "perturb", "perturb_min_scale", "cascade_trust", "gamma_weights")
 
 
 class TrainConfig(BaseModel):
@@ -45,6 +45,7 @@ class TrainConfig(BaseModel):
     perturb: tuple[float, float, float] = DEFAULT_NOISE
     perturb_min_scale: float = 1.0
     cascade_trust: float = 0.0
+    gamma_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)
 
     @classmethod
     def from_args(cls, args) -> "TrainConfig":
@@ -56,7 +57,8 @@ class TrainConfig(BaseModel):
                    refine_from_gt=args.refine_from_gt or 0.0, reinit=args.reinit, freeze=args.freeze,
                    freeze_backbone_stages=args.freeze_backbone_stages,
                    perturb=tuple(args.perturb or DEFAULT_NOISE), perturb_min_scale=args.perturb_min_scale or 1.0,
-                   cascade_trust=args.cascade_trust or 0.0)
+                   cascade_trust=args.cascade_trust or 0.0,
+                   gamma_weights=tuple(args.gamma_weights or (1.0, 1.0, 1.0)))
 
     @classmethod
     def from_stored(cls, text: str) -> "TrainConfig":

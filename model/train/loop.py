@@ -186,7 +186,8 @@ class Trainer:
         if self.frozen and not any(p.requires_grad for p in model.parameters()):
             raise SystemExit(f"crt6d train: --freeze {' '.join(self.frozen)} leaves nothing to train")
         self.model = model.to(device).to(memory_format=torch.channels_last)
-        self.loss_fn = PoseLoss(self.objects, alpha=hp.alpha, trust=hp.cascade_trust).to(device)
+        self.loss_fn = PoseLoss(self.objects, alpha=hp.alpha, trust=hp.cascade_trust,
+                                gamma_weights=hp.gamma_weights).to(device)
         self.aux_head = self.aux_loss = None
         self.aux_stride = 0
         self.train_net = self.model
@@ -487,6 +488,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="train refiners 2..N only on crops whose input pose is within TAU x diameter in "
                          "rotation (symmetric-aware mean point distance; loss.py); default 0 = every crop; "
                          "can be changed on --resume")
+    ap.add_argument("--gamma-weights", type=float, nargs=3, default=None, metavar=("WX", "WY", "WZ"),
+                    help="weights of the three components of the position loss |gamma - gamma_gt| (default "
+                         "1 1 1, the paper's plain L1); WZ > 1 pulls harder on depth, which the plain L1 "
+                         "under-weighs against ADD (loss.py); can be changed on --resume")
     ap.add_argument("--aux", type=float, default=0.0,
                     help="weight of the training-only dense auxiliary loss (visible mask + model coordinates "
                          "from depth, model/train/aux.py); 0 = the paper's objective alone")

@@ -5,7 +5,12 @@
 * ``L_R = mean_x || R x - R_gt x ||_1`` over the object's model points x, in **metres** (as GDR-Net;
   the paper gives no unit), min over the object's symmetry transforms S for symmetric objects
   (``R_gt (S_R x + S_t)``, NOCS-style), so a pose equivalent under a symmetry costs nothing;
-* ``L_pos = || gamma - gamma_gt ||_1`` (invariant to symmetries).
+* ``L_pos = || gamma - gamma_gt ||_1`` (invariant to symmetries); ``gamma_weights`` (``crt6d train
+  --gamma-weights WX WY WZ``, default 1 1 1 = the paper's plain L1) weighs the three components, e.g.
+  to give the depth term gamma_z more pull: per unit of gamma, an error in gamma_z moves the object
+  ``1000 * s * f / (side**2 * t_z)`` times as many millimetres as one in gamma_x (s the crop size, f
+  the focal length in px, side the crop box in px, t_z in mm; about 9 for the median real-dev crop at
+  s = 128), so the plain L1 under-weighs depth against what ADD counts.
 
 lambda schedule (``lambda_schedule``): ``"paper"`` (default) is the literal text: lambda = 0 for the
 first 20% of iterations, then (N-1)/N. ``"coarse_first"`` reads the stated reason the other way round
@@ -45,10 +50,14 @@ def lambda_at(step: int, total: int, n_refiners: int, schedule: str = "paper", w
 class PoseLoss(torch.nn.Module):
     """Holds per-object model points (m) and padded symmetry transforms as buffers."""
 
-    def __init__(self, objects: ObjectSet, alpha: float = 3.0, n_points: int = 500, trust: float = 0.0) -> None:
+    def __init__(self, objects: ObjectSet, alpha: float = 3.0, n_points: int = 500, trust: float = 0.0,
+                 gamma_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> None:
         super().__init__()
         if trust < 0:
             raise ValueError(f"trust must be >= 0 (0 = off), got {trust}")
+        if len(gamma_weights) != 3 or min(gamma_weights) < 0:
+            raise ValueError(f"gamma_weights must be three weights >= 0, got {gamma_weights}")
+        self.register_buffer("gamma_weights", torch.tensor([float(w) for w in gamma_weights]))
         self.alpha = alpha
         self.trust = float(trust)
         pts = torch.from_numpy(objects.model_points[:, :n_points]).float() / 1000.0  # [N,M,3] m
@@ -77,7 +86,7 @@ class PoseLoss(torch.nn.Module):
         """Total loss (scalar) and per-iteration parts {"L_R": [T], "L_pos": [T], "L": [T], "trusted": [T]}
         ("trusted": the fraction of crops each iteration's loss is averaged over; all 1 unless ``trust``)."""
         lr_b = self.rotation_loss(out.R.float(), R_gt.float(), obj_idx)  # [B,T]
-        lp_b = (out.gamma.float() - gamma_gt.float()[:, None]).abs().sum(-1)  # [B,T]
+        lp_b = ((out.gamma.float() - gamma_gt.float()[:, None]).abs() * self.gamma_weights).sum(-1)  # [B,T]
         weight = torch.ones_like(lr_b)
         if self.trust > 0 and lr_b.shape[1] > 2:  # refiner i >= 2 reads the pose of iteration i-1
             close = (lr_b[:, 1:-1].detach() < self.trust * self.diameters[obj_idx][:, None]).float()  # [B,T-2]
