@@ -18,7 +18,7 @@ def _args(**kw):
     base = dict(iters=None, init=None, batch=32, lr=1e-4, seed=0, lambda_schedule="paper", alpha=3.0,
                 data=["/d"], data_weights=None, amp="auto", preset="cpu", min_visib=0.1, no_augment=False,
                 optim="ranger", aux=0.0, refine_from_gt=None, reinit=None, freeze=None, freeze_backbone_stages=0,
-                perturb=None, perturb_min_scale=None, cascade_trust=None)
+                perturb=None, perturb_min_scale=None, cascade_trust=None, gamma_weights=None)
     base.update(kw)
     return argparse.Namespace(**base)
 
@@ -27,6 +27,7 @@ def test_old_runs_load_with_the_defaults_they_trained_with():
     hp = TrainConfig.from_stored(json.dumps(OLD_RUN))
     assert hp.iters == 8000 and hp.optim == "ranger" and hp.perturb == DEFAULT_NOISE and hp.cascade_trust == 0.0
     assert hp.freeze is None and hp.freeze_backbone_stages == 0 and hp.aux == 0.0
+    assert hp.gamma_weights == (1.0, 1.0, 1.0)  # the paper's plain L1, what runs before the option used
     again = TrainConfig.from_stored(hp.stored())
     assert again == hp
     assert json.loads(hp.stored())["perturb"] == list(DEFAULT_NOISE)
@@ -36,6 +37,7 @@ def test_new_run_and_resume_overrides():
     hp = TrainConfig.from_args(_args(perturb=[20, 0.05, 0.1]))
     assert hp.iters == DEFAULT_ITERS and hp.perturb == (20.0, 0.05, 0.1) and hp.refine_from_gt == 0.0
     r = hp.resumed(_args(cascade_trust=0.1, iters=30000, lr=5.0, batch=1))
-    assert r.cascade_trust == 0.1 and r.iters == 30000
+    assert r.cascade_trust == 0.1 and r.iters == 30000 and r.gamma_weights == (1.0, 1.0, 1.0)
+    assert hp.resumed(_args(gamma_weights=[1, 1, 5])).gamma_weights == (1.0, 1.0, 5.0)
     assert (r.lr, r.batch) == (hp.lr, hp.batch)  # only the resumable options and --iters change
     assert hp.resumed(_args()) == hp
