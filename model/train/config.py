@@ -12,6 +12,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from crt6d.model.train.loss import PAPER_GAMMA_WEIGHTS
 from crt6d.model.train.perturb import DEFAULT_NOISE
 
 DEFAULT_ITERS = 20000  # --iters of a new run
@@ -45,7 +46,7 @@ class TrainConfig(BaseModel):
     perturb: tuple[float, float, float] = DEFAULT_NOISE
     perturb_min_scale: float = 1.0
     cascade_trust: float = 0.0
-    gamma_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    gamma_weights: tuple[float, float, float] = PAPER_GAMMA_WEIGHTS
 
     @classmethod
     def from_args(cls, args) -> "TrainConfig":
@@ -58,7 +59,7 @@ class TrainConfig(BaseModel):
                    freeze_backbone_stages=args.freeze_backbone_stages,
                    perturb=tuple(args.perturb or DEFAULT_NOISE), perturb_min_scale=args.perturb_min_scale or 1.0,
                    cascade_trust=args.cascade_trust or 0.0,
-                   gamma_weights=tuple(args.gamma_weights or (1.0, 1.0, 1.0)))
+                   gamma_weights=tuple(args.gamma_weights or PAPER_GAMMA_WEIGHTS))
 
     @classmethod
     def from_stored(cls, text: str) -> "TrainConfig":

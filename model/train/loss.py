@@ -32,6 +32,8 @@ import torch
 from crt6d.model.network import PoseOutput
 from crt6d.model.objects import ObjectSet
 
+PAPER_GAMMA_WEIGHTS = (1.0, 1.0, 1.0)  # plain L1 on gamma, the paper's position loss
+
 
 def lambda_at(step: int, total: int, n_refiners: int, schedule: str = "paper", warm_frac: float = 0.2) -> float:
     late = (n_refiners - 1) / n_refiners if n_refiners > 0 else 1.0
@@ -51,7 +53,7 @@ class PoseLoss(torch.nn.Module):
     """Holds per-object model points (m) and padded symmetry transforms as buffers."""
 
     def __init__(self, objects: ObjectSet, alpha: float = 3.0, n_points: int = 500, trust: float = 0.0,
-                 gamma_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> None:
+                 gamma_weights: tuple[float, float, float] = PAPER_GAMMA_WEIGHTS) -> None:
         super().__init__()
         if trust < 0:
             raise ValueError(f"trust must be >= 0 (0 = off), got {trust}")
