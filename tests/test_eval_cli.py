@@ -90,6 +90,7 @@ def test_eval_cli_gt_boxes_all_iterations(ckpt, tiny_bop, tmp_path, capsys):
                     "ar_mssd", "ar_mspd"):
             assert 0.0 <= o[key] <= 100.0, (it, key)
         assert o["n"] == 4
+        assert d["ceilings"]["as_estimated"] == pytest.approx(o["add_s_0.1d"]) and d["ceilings"]["n"] == 4
         assert set(d["per_object"]) == {"1", "2", "3"}
         assert d["per_object"]["1"]["n"] == 2
     # AR_VSD is there exactly when the depth renderer works here, and then with the combined AR
@@ -135,6 +136,13 @@ def test_eval_cli_oracle_poses_score_100(ckpt, tiny_bop, monkeypatch, capsys):
         for o in ("1", "2", "3"):
             assert s["iterations"]["1"]["per_object"][o][k] == pytest.approx(100.0), (o, k)
     assert s["iterations"]["2"]["mean_over_objects"]["add_s_0.1d"] == pytest.approx(100.0)
+    # the ceilings name the part that fails: iteration 0 is 1 m off sideways at the true depth
+    c0, c2 = s["iterations"]["0"]["ceilings"], s["iterations"]["2"]["ceilings"]
+    assert c0["n"] == c2["n"] == s["iterations"]["0"]["overall"]["n"]
+    assert (c0["as_estimated"], c0["true_depth"], c0["true_rotation"]) == (0.0, 0.0, 0.0)
+    assert c0["true_translation"] == c0["depth_within"] == 100.0 and c0["median_depth_error"] == 0.0
+    assert all(c2[k] == 100.0 for k in ("as_estimated", "true_depth", "true_translation", "true_rotation",
+                                        "depth_within"))
 
 
 def test_eval_cli_detections_and_iterations(ckpt, tiny_bop, tmp_path, capsys):
@@ -164,6 +172,7 @@ def test_eval_cli_table_output(ckpt, tiny_bop, capsys):
                    "--iterations", "0", "--no-vsd", "--no-progress"])
     out = capsys.readouterr().out
     assert rc == 0 and "boxes: gt" in out and "auc_add_s_10cm" in out
+    assert "with one part of the pose true" in out and "true_depth" in out and "median_depth_error" in out
 
 
 LMO = Path(__file__).resolve().parents[1].parent / "shared" / "lmo"

@@ -14,6 +14,9 @@ What is measured (docs/architecture.md#evaluation; definitions in :mod:`metrics`
   per-object numbers (the LM-O tables' convention).
 - BOP'19 AR_MSSD, AR_MSPD, and AR_VSD when the split has depth and a depth renderer is available
   (else reported as unavailable with the reason), and their mean AR when all three exist.
+- Ceilings: ADD(-S)@0.1d with the true depth (on the estimated ray), the true translation or the
+  true rotation put into the estimates, the targets whose depth alone is within 0.1 d, and the median
+  relative depth error (:func:`scoring.error_ceilings`): which part of the pose fails the targets.
 
 All numbers are percentages. Boxes: ``--boxes gt`` crops every valid target GT instance from its
 ``bbox_visib`` (optionally jittered, seeded; score 1), ``--boxes FILE`` uses a BOP-style detection file
@@ -53,7 +56,7 @@ from . import bop_ar, metrics, results
 from .bop_ar import GtPose, Target
 from .types import CropRequest, ObjectData, Predictions  # noqa: F401  (run.CropRequest etc. stay importable)
 
-from .scoring import IndexedEstimate, add_type_metrics, bop_metrics, bop_pair_errors, pair_estimates
+from .scoring import IndexedEstimate, add_type_metrics, bop_metrics, bop_pair_errors, error_ceilings, pair_estimates
 
 
 # ----------------------------------------------------------------------------------------- inputs
@@ -565,7 +568,8 @@ def evaluate(cfg: EvalConfig, log=print) -> dict:
             per_object[str(o)] = {"name": objs[o].name, **add_m["per_object"].get(o, {}), **bop_m["per_object"].get(o, {})}
         per_iter[str(it)] = {"overall": {**add_m["overall"], **bop_m["overall"]},
                              "mean_over_objects": add_m["mean_over_objects"], "per_object": per_object,
-                             "bop_recall_per_threshold": bop_m["per_threshold"]}
+                             "bop_recall_per_threshold": bop_m["per_threshold"],
+                             "ceilings": error_ceilings(pairs, objs)}
         final = it == n_iters - 1
         if cfg.out is not None and cfg.csv_per_iteration:
             path = _iteration_csv_path(cfg.out, it)
@@ -618,6 +622,16 @@ def format_table(summary: dict) -> str:
         lines.append(f"{it:>4}  " + "  ".join(f"{o[c]:>14.2f}" if c in o else f"{'-':>14}" for c in cols))
     if not summary["ar_vsd"]["available"]:
         lines.append(f"AR_VSD unavailable: {summary['ar_vsd']['reason']}")
+    ceil_cols = ["as_estimated", "true_depth", "true_translation", "true_rotation", "depth_within", "median_depth_error"]
+    first = next(iter(summary["iterations"].values()), {}).get("ceilings")
+    if first:
+        lines += [f"ADD(-S)@{first['factor']:g}d with one part of the pose true (what fails the targets; "
+                  f"depth_within: |t_z error| < {first['factor']:g}d alone; median_depth_error: |t_z/t_z,gt - 1|, %):",
+                  "iter  " + "  ".join(f"{c:>18}" for c in ceil_cols)]
+        for it, d in summary["iterations"].items():
+            c = d["ceilings"]
+            lines.append(f"{it:>4}  " + "  ".join(f"{c[k]:>18.2f}" if c.get(k) is not None else f"{'-':>18}"
+                                              for k in ceil_cols))
     return "\n".join(lines)
 
 

@@ -57,6 +57,43 @@ def _pct(x: float) -> float:
     return round(100.0 * float(x), 4)
 
 
+CEILING_FACTOR = 0.1
+
+
+def error_ceilings(pairs, objs: "dict[int, ObjectData]", factor: float = CEILING_FACTOR) -> dict:
+    """Which part of the pose fails the targets: ADD(-S)@``factor``·d of the same estimates with one
+    part replaced by the ground truth, pooled over ``pairs`` (from :func:`pair_estimates`).
+
+    ``true_depth``: t scaled along its own ray to the true t_z (rotation and image position kept);
+    ``true_translation``: t replaced by the true t; ``true_rotation``: R replaced by the true R. Also
+    ``depth_within``: |t_z - t_z,gt| alone under ``factor``·d, and ``median_depth_error``: the median of
+    |t_z / t_z,gt - 1| over the targets with an estimate (the others count as misses, and are left out
+    of the median). Percentages; ``n`` targets."""
+    hits = defaultdict(int)
+    rel = []
+    for g, e, err in pairs:
+        ob = objs[g.obj_id]
+        lim = factor * ob.diameter
+        if e is None:
+            continue
+        t = np.asarray(e.t, np.float64)
+        hits["as_estimated"] += err < lim
+        ratio = float(g.t[2]) / float(t[2]) if t[2] > 0 else math.nan
+        if math.isfinite(ratio):
+            hits["true_depth"] += metrics.add_s_auto(e.R, t * ratio, g.R, g.t, ob.points, ob.symmetric) < lim
+        hits["true_translation"] += metrics.add_s_auto(e.R, g.t, g.R, g.t, ob.points, ob.symmetric) < lim
+        hits["true_rotation"] += metrics.add_s_auto(g.R, t, g.R, g.t, ob.points, ob.symmetric) < lim
+        hits["depth_within"] += abs(float(t[2]) - float(g.t[2])) < lim
+        rel.append(abs(float(t[2]) / float(g.t[2]) - 1.0))
+    n = len(pairs)
+    out = {k: _pct(hits[k] / max(n, 1)) for k in
+           ("as_estimated", "true_depth", "true_translation", "true_rotation", "depth_within")}
+    out["median_depth_error"] = _pct(np.median(rel)) if rel else None
+    out["factor"] = factor
+    out["n"] = n
+    return out
+
+
 def add_type_metrics(pairs, objs: "dict[int, ObjectData]") -> dict:
     """ADD(-S)@k, AUC ADD(-S) 10 cm, n deg n cm — overall (pooled), mean over objects, per object."""
     per_obj: dict[int, dict[str, list]] = defaultdict(lambda: defaultdict(list))
