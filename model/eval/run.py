@@ -56,7 +56,8 @@ from . import bop_ar, metrics, results
 from .bop_ar import GtPose, Target
 from .types import CropRequest, ObjectData, Predictions  # noqa: F401  (run.CropRequest etc. stay importable)
 
-from .scoring import IndexedEstimate, add_type_metrics, bop_metrics, bop_pair_errors, error_ceilings, pair_estimates
+from .scoring import (CEILING_KEYS, IndexedEstimate, add_type_metrics, bop_metrics, bop_pair_errors, error_ceilings,
+                      pair_estimates)
 
 
 # ----------------------------------------------------------------------------------------- inputs
@@ -622,7 +623,7 @@ def format_table(summary: dict) -> str:
         lines.append(f"{it:>4}  " + "  ".join(f"{o[c]:>14.2f}" if c in o else f"{'-':>14}" for c in cols))
     if not summary["ar_vsd"]["available"]:
         lines.append(f"AR_VSD unavailable: {summary['ar_vsd']['reason']}")
-    ceil_cols = ["as_estimated", "true_depth", "true_translation", "true_rotation", "depth_within", "median_depth_error"]
+    ceil_cols = [*CEILING_KEYS, "median_depth_error"]
     first = next(iter(summary["iterations"].values()), {}).get("ceilings")
     if first:
         lines += [f"ADD(-S)@{first['factor']:g}d with one part of the pose true (what fails the targets; "

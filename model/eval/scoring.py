@@ -58,6 +58,7 @@ def _pct(x: float) -> float:
 
 
 CEILING_FACTOR = 0.1
+CEILING_KEYS = ("as_estimated", "true_depth", "true_translation", "true_rotation", "depth_within")
 
 
 def error_ceilings(pairs, objs: "dict[int, ObjectData]", factor: float = CEILING_FACTOR) -> dict:
@@ -78,16 +79,14 @@ def error_ceilings(pairs, objs: "dict[int, ObjectData]", factor: float = CEILING
             continue
         t = np.asarray(e.t, np.float64)
         hits["as_estimated"] += err < lim
-        ratio = float(g.t[2]) / float(t[2]) if t[2] > 0 else math.nan
-        if math.isfinite(ratio):
-            hits["true_depth"] += metrics.add_s_auto(e.R, t * ratio, g.R, g.t, ob.points, ob.symmetric) < lim
+        if t[2] > 0:  # else no point of the ray lies in front of the camera: a miss
+            hits["true_depth"] += metrics.add_s_auto(e.R, t * (g.t[2] / t[2]), g.R, g.t, ob.points, ob.symmetric) < lim
         hits["true_translation"] += metrics.add_s_auto(e.R, g.t, g.R, g.t, ob.points, ob.symmetric) < lim
         hits["true_rotation"] += metrics.add_s_auto(g.R, t, g.R, g.t, ob.points, ob.symmetric) < lim
         hits["depth_within"] += abs(float(t[2]) - float(g.t[2])) < lim
         rel.append(abs(float(t[2]) / float(g.t[2]) - 1.0))
     n = len(pairs)
-    out = {k: _pct(hits[k] / max(n, 1)) for k in
-           ("as_estimated", "true_depth", "true_translation", "true_rotation", "depth_within")}
+    out = {k: _pct(hits[k] / max(n, 1)) for k in CEILING_KEYS}
     out["median_depth_error"] = _pct(np.median(rel)) if rel else None
     out["factor"] = factor
     out["n"] = n
