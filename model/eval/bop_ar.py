@@ -220,6 +220,23 @@ def recall(groups: Sequence[MatchGroup], name: str, threshold: float, tau_index:
     return dict(hits), dict(totals)
 
 
+def matched_keys(groups: Sequence[MatchGroup], name: str, threshold: float,
+                 relative_to_diameter: bool = False) -> tuple[set, set]:
+    """The valid GT that :func:`recall` counts as hits, and all valid GT, as keys
+    (scene_id, im_id, obj_id, j) with j the GT's position among that object's GT in the image (in
+    gt_id order): the same keys for any two results files scored on one split."""
+    hit, valid = set(), set()
+    for g in groups:
+        valid.update((g.scene_id, g.im_id, g.obj_id, int(j)) for j in np.flatnonzero(g.gt_valid))
+        if len(g.scores) == 0 or not len(g.gt_valid):
+            continue
+        th = threshold * g.diameter if relative_to_diameter else threshold
+        for j in greedy_match(g.errors[name], th):
+            if j >= 0 and g.gt_valid[j]:
+                hit.add((g.scene_id, g.im_id, g.obj_id, int(j)))
+    return hit, valid
+
+
 def _ar(groups, name, settings) -> dict:
     """Mean recall over threshold settings [(threshold, tau_index, relative)], overall and per object;
     ``per_setting`` = the pooled recall of every setting, in the order given."""

@@ -623,6 +623,12 @@ def format_table(summary: dict) -> str:
         lines.append(f"{it:>4}  " + "  ".join(f"{o[c]:>14.2f}" if c in o else f"{'-':>14}" for c in cols))
     if not summary["ar_vsd"]["available"]:
         lines.append(f"AR_VSD unavailable: {summary['ar_vsd']['reason']}")
+    cis = [(it, d["overall"]["add_s_0.1d_ci95"]) for it, d in summary["iterations"].items()
+           if "add_s_0.1d_ci95" in d["overall"]]
+    if cis:
+        n = next(iter(summary["iterations"].values()))["overall"]["n"]
+        lines.append(f"add_s_0.1d 95 % interval (Wilson, n = {n}): "
+                     + "  ".join(f"{it}: {lo:.1f}-{hi:.1f}" for it, (lo, hi) in cis))
     ceil_cols = [*CEILING_KEYS, "median_depth_error"]
     first = next(iter(summary["iterations"].values()), {}).get("ceilings")
     if first:

@@ -2,6 +2,7 @@
 
     crt6d score --data /work/shared/lmo --split real-dev --results METHOD_lmo-realdev.csv \\
         [--targets test_targets_bop19.json] [--models DIR] [--no-vsd] [--out SUMMARY.json] [--json]
+        [--against OTHER_lmo-realdev.csv]
 
 The numbers are the BOP toolkit's (``scripts/eval_bop19_pose.py``): per target only the
 ``inst_count`` best-scored estimates of that object in that image count; errors on the vertices of
@@ -14,8 +15,13 @@ decreasing score with strict ``<``; recall pooled over all valid GT. The scoring
 Targets: ``--targets``, else the split's (or dataset's) ``test_targets_bop19.json``, else built from
 the GT (visib_fract >= 0.1). Every target image must be in the split. The summary (``--out``) holds
 AR, AR_VSD, AR_MSSD, AR_MSPD, the recall at every threshold, per object, the ADD(-S) recall at
-0.02 / 0.05 / 0.1 x diameter and every scored estimate's errors, all as fractions in [0, 1] like the
-toolkit prints them.
+0.02 / 0.05 / 0.1 x diameter with the 95 % Wilson interval of each, and every scored estimate's
+errors, all as fractions in [0, 1] like the toolkit prints them.
+
+``--against OTHER.csv`` scores a second results file on the same targets and compares the two on
+ADD(-S)@0.1d target by target: how many targets each gets that the other misses, and the exact McNemar
+p-value of that split (on a few dozen targets, differences of two or three targets are common between
+equally good methods; :mod:`significance`).
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import bop_ar, results, run, scoring
+from . import bop_ar, results, run, scoring, significance
 
 __all__ = ["score_results", "format_table", "main"]
 
@@ -57,9 +63,24 @@ def _num(x: float) -> float | None:
 
 def score_results(data: str | Path, split: str | None, results_path: str | Path,
                   targets_path: str | Path | None = None, models: str | Path | None = None,
-                  vsd: str = "auto", progress: bool = False) -> dict:
+                  vsd: str = "auto", progress: bool = False, against: str | Path | None = None) -> dict:
     """Score a BOP'19 results CSV on a BOP split; returns the JSON summary (see module docstring).
-    Raises ValueError (malformed CSV, targets outside the split or the models) or FileNotFoundError."""
+    ``against``: a second results CSV, scored the same way and compared target by target
+    (``"comparison"``). Raises ValueError (malformed CSV, targets outside the split or the models) or
+    FileNotFoundError."""
+    out = _score_one(data, split, results_path, targets_path, models, vsd, progress)
+    if against is not None:
+        other = _score_one(data, split, against, targets_path, models, "off", progress)
+        keys_a, keys_b = out.pop("_keys"), other.pop("_keys")
+        cmp = {"results_a": str(results_path), "results_b": str(against), "metric": "ADD(-S)@0.1d",
+               **significance.paired_comparison(keys_a["hits"], keys_b["hits"], keys_a["valid"])}
+        cmp["ar_mssd_b"], cmp["ar_mspd_b"] = other["ar_mssd"], other["ar_mspd"]
+        out["comparison"] = cmp
+    out.pop("_keys", None)
+    return out
+
+
+def _score_one(data, split, results_path, targets_path, models, vsd, progress) -> dict:
     from crt6d.model.data.bop import BopDataset, read_models_info
 
     rows = results.read_results(results_path, check_times=True)  # a malformed file fails first
@@ -83,7 +104,10 @@ def score_results(data: str | Path, split: str | None, results_path: str | Path,
     ests = [scoring.IndexedEstimate(i, scene_id=e.scene_id, im_id=e.im_id, obj_id=e.obj_id, score=e.score,
                                     R=e.R, t=e.t, time=e.time) for i, e in enumerate(kept)]
     sc = scoring.bop_scores(ests, st.gts, st.targets, objs,
-                            lambda e, g: {n: v[0] for n, v in pair_err[(e.req, g.gt_id)].items()})
+                            lambda e, g: {n: v[0] for n, v in pair_err[(e.req, g.gt_id)].items()}, hit_keys=True)
+    n_valid = len(sc.get("valid_gt_keys", ()))
+    ci = {k: [round(x, 6) for x in significance.wilson_interval(len(h), n_valid)]
+          for k, h in sc.get("add_s_hit_keys", {}).items()}
 
     errors = []
     for i, e in enumerate(kept):
@@ -116,12 +140,14 @@ def score_results(data: str | Path, split: str | None, results_path: str | Path,
         "recall_mspd": fr(sc["recall_mspd"]),
         **({"recall_vsd": fr(sc["recall_vsd"])} if "recall_vsd" in sc else {}),
         "recall_add_s": fr(sc["recall_add_s"]),
+        "recall_add_s_ci95": ci,
         "per_object": {str(o): {"name": objs[o].name, **fr(v)} for o, v in sc["per_object"].items()},
         "vsd": vsd_info,
         "units": "fractions in [0, 1] (as the BOP toolkit prints them); MSSD thresholds x diameter, MSPD "
                  "thresholds px at a 640-wide image, ADD(-S) thresholds x diameter; errors: mssd, ad in mm, "
                  "mspd in px x 640/width, null = inf (centres at least one diameter apart: the toolkit's shortcut)",
         "errors": errors,
+        "_keys": {"hits": sc.get("add_s_hit_keys", {}).get("0.1", set()), "valid": sc.get("valid_gt_keys", set())},
     }
 
 
@@ -150,11 +176,22 @@ def format_table(s: dict) -> str:
         lines.append("    " + "  ".join(f"{tau}: {v(float(np.mean(list(d.values()))))}"
                                         for tau, d in s["recall_vsd"].items()))
     lines.append("  ADD(-S) (x diameter)  " + "  ".join(f"{k}d: {v(x)}" for k, x in s["recall_add_s"].items()))
+    if "0.1" in s.get("recall_add_s_ci95", {}):
+        lo, hi = s["recall_add_s_ci95"]["0.1"]
+        lines.append(f"  ADD(-S)@0.1d 95 % interval (Wilson, {s['targets']['n_valid_gt']} valid GT): {lo:.4f} .. {hi:.4f}")
     lines += ["", "per object"]
     cols = ["ar_mssd", "ar_mspd"] + (["ar_vsd", "ar"] if s["ar_vsd"] is not None else []) + ["recall_add_s_0.1d"]
     lines.append(f"  {'obj':>4}  {'name':<14}" + "".join(f"{c:>18}" for c in cols))
     for o, d in s["per_object"].items():
         lines.append(f"  {o:>4}  {d['name']:<14}" + "".join(f"{v(d.get(c)):>18}" for c in cols))
+    if "comparison" in s:
+        c = s["comparison"]
+        lines += ["", f"against {c['results_b']} on {c['metric']}, {c['n']} valid GT",
+                  f"  A (this file) {c['a']} = {c['recall_a']:.4f} [{c['ci95_a'][0]:.4f} .. {c['ci95_a'][1]:.4f}]   "
+                  f"B {c['b']} = {c['recall_b']:.4f} [{c['ci95_b'][0]:.4f} .. {c['ci95_b'][1]:.4f}]",
+                  f"  both {c['both']}  only A {c['only_a']}  only B {c['only_b']}  neither {c['neither']}   "
+                  f"exact McNemar p = {c['p_value']:.3g}",
+                  f"  AR_MSSD A {v(s['ar_mssd'])} B {v(c['ar_mssd_b'])}   AR_MSPD A {v(s['ar_mspd'])} B {v(c['ar_mspd_b'])}"]
     return "\n".join(lines)
 
 
@@ -171,6 +208,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None, help="write the JSON summary to this file")
     p.add_argument("--json", action="store_true", help="print the JSON summary to stdout (else a table)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--against", type=Path, default=None,
+                   help="a second results CSV on the same split: compare the two target by target on "
+                        "ADD(-S)@0.1d (counts each way, exact McNemar p-value)")
     return p
 
 
@@ -178,7 +218,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         summary = score_results(args.data, args.split, args.results, args.targets, args.models,
-                                "off" if args.no_vsd else "auto", progress=not args.no_progress)
+                                "off" if args.no_vsd else "auto", progress=not args.no_progress,
+                                against=args.against)
     except (FileNotFoundError, KeyError, ValueError) as e:
         msg = e.args[0] if isinstance(e, KeyError) and e.args else e
         print(f"crt6d score: error: {msg}", file=sys.stderr)

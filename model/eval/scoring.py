@@ -14,7 +14,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from . import bop_ar, metrics
+from . import bop_ar, metrics, significance
 from .bop_ar import Estimate, GtPose
 
 from .types import CropRequest, ObjectData, Predictions
@@ -94,7 +94,8 @@ def error_ceilings(pairs, objs: "dict[int, ObjectData]", factor: float = CEILING
 
 
 def add_type_metrics(pairs, objs: "dict[int, ObjectData]") -> dict:
-    """ADD(-S)@k, AUC ADD(-S) 10 cm, n deg n cm — overall (pooled), mean over objects, per object."""
+    """ADD(-S)@k, AUC ADD(-S) 10 cm, n deg n cm — overall (pooled), mean over objects, per object;
+    ``add_s_0.1d_ci95``: the 95 % Wilson interval of ADD(-S)@0.1d (overall and per object)."""
     per_obj: dict[int, dict[str, list]] = defaultdict(lambda: defaultdict(list))
     for g, e, err in pairs:
         d = per_obj[g.obj_id]
@@ -115,12 +116,15 @@ def add_type_metrics(pairs, objs: "dict[int, ObjectData]") -> dict:
         for deg, cm in DEG_CM:
             b[f"{deg}deg{cm}cm"] = _pct(((re_ < deg) & (te_ < 10.0 * cm)).sum() / n)
         b["n"] = int(len(err))
+        lo, hi = significance.wilson_interval(int((err < 0.1 * diam).sum()), len(err))
+        b["add_s_0.1d_ci95"] = [_pct(lo), _pct(hi)]
         return b
 
     per = {o: block(d["err"], d["diam"], d["re"], d["te"]) for o, d in sorted(per_obj.items())}
     all_ = {k: [v for d in per_obj.values() for v in d[k]] for k in ("err", "diam", "re", "te")}
     overall = block(all_["err"], all_["diam"], all_["re"], all_["te"]) if pairs else {}
-    mean = {k: round(float(np.mean([p[k] for p in per.values()])), 4) for k in overall if k != "n"} if per else {}
+    mean = {k: round(float(np.mean([p[k] for p in per.values()])), 4) for k in overall
+            if k != "n" and not k.endswith("_ci95")} if per else {}
     return {"overall": overall, "mean_over_objects": mean, "per_object": per}
 
 
@@ -220,7 +224,7 @@ def _label(x: float) -> str:
     return f"{x:g}"
 
 
-def bop_scores(estimates, gts, targets, objs: "dict[int, ObjectData]", error_fn) -> dict:
+def bop_scores(estimates, gts, targets, objs: "dict[int, ObjectData]", error_fn, hit_keys: bool = False) -> dict:
     """The BOP'19 scores of a set of estimates as the toolkit reports them, fractions in [0, 1]: the one
     scoring path of ``crt6d eval`` (per iteration) and ``crt6d score``.
 
@@ -230,6 +234,8 @@ def bop_scores(estimates, gts, targets, objs: "dict[int, ObjectData]", error_fn)
     matching),
     ``"per_object": {obj_id: {"ar_mssd", "ar_mspd", "recall_add_s_0.1d", ...}}, "n_valid_gt"}``, plus
     ``"ar_vsd"``, ``"recall_vsd": {tau: {th: r}}`` and ``"ar"`` (mean of the three) with VSD errors.
+    With ``hit_keys`` also ``"add_s_hit_keys": {"0.1": set of GT keys hit, ..}`` and ``"valid_gt_keys"``
+    (keys of :func:`bop_ar.matched_keys`), for paired comparisons of two results files.
     """
     groups = bop_ar.build_groups(estimates, gts, targets, {o: ob.diameter for o, ob in objs.items()}, error_fn)
     ars = bop_ar.average_recalls(groups)
@@ -259,6 +265,10 @@ def bop_scores(estimates, gts, targets, objs: "dict[int, ObjectData]", error_fn)
             for o, tot in totals.items():
                 if tot:
                     per_obj[o][f"recall_add_s_{_label(k)}d"] = hits.get(o, 0) / tot
+            if hit_keys:
+                hit, valid = bop_ar.matched_keys(groups, "ad", k, True)
+                out.setdefault("add_s_hit_keys", {})[_label(k)] = hit
+                out["valid_gt_keys"] = valid
     out["per_object"] = dict(sorted(per_obj.items()))
     out["n_valid_gt"] = int(sum(int(g.gt_valid.sum()) for g in groups))
     return out
