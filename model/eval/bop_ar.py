@@ -198,6 +198,18 @@ def greedy_match(errors: np.ndarray, threshold: float) -> np.ndarray:
     return out
 
 
+def _group_hits(g: MatchGroup, name: str, threshold: float, tau_index: int | None,
+                relative_to_diameter: bool) -> list[int]:
+    """Indices of the valid GT of one group that its estimates match under one threshold setting."""
+    if len(g.scores) == 0 or not len(g.gt_valid):
+        return []
+    err = g.errors[name]
+    if tau_index is not None:
+        err = err[..., tau_index]
+    th = threshold * g.diameter if relative_to_diameter else threshold
+    return [int(j) for j in greedy_match(err, th) if j >= 0 and g.gt_valid[j]]
+
+
 def recall(groups: Sequence[MatchGroup], name: str, threshold: float, tau_index: int | None = None,
            relative_to_diameter: bool = False) -> tuple[dict[int, int], dict[int, int]]:
     """Hits and valid-GT counts per object for one error type and one threshold setting.
@@ -209,14 +221,8 @@ def recall(groups: Sequence[MatchGroup], name: str, threshold: float, tau_index:
     totals: dict[int, int] = defaultdict(int)
     for g in groups:
         totals[g.obj_id] += int(g.gt_valid.sum())
-        if len(g.scores) == 0 or not len(g.gt_valid):
-            continue
-        err = g.errors[name]
-        if tau_index is not None:
-            err = err[..., tau_index]
-        th = threshold * g.diameter if relative_to_diameter else threshold
-        match = greedy_match(err, th)
-        hits[g.obj_id] += int(sum(1 for j in match if j >= 0 and g.gt_valid[j]))
+        if len(g.scores) and len(g.gt_valid):  # objects with no estimate at all stay out of ``hits``
+            hits[g.obj_id] += len(_group_hits(g, name, threshold, tau_index, relative_to_diameter))
     return dict(hits), dict(totals)
 
 
@@ -228,12 +234,8 @@ def matched_keys(groups: Sequence[MatchGroup], name: str, threshold: float,
     hit, valid = set(), set()
     for g in groups:
         valid.update((g.scene_id, g.im_id, g.obj_id, int(j)) for j in np.flatnonzero(g.gt_valid))
-        if len(g.scores) == 0 or not len(g.gt_valid):
-            continue
-        th = threshold * g.diameter if relative_to_diameter else threshold
-        for j in greedy_match(g.errors[name], th):
-            if j >= 0 and g.gt_valid[j]:
-                hit.add((g.scene_id, g.im_id, g.obj_id, int(j)))
+        hit.update((g.scene_id, g.im_id, g.obj_id, j)
+                   for j in _group_hits(g, name, threshold, None, relative_to_diameter))
     return hit, valid
 
 

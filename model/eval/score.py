@@ -68,19 +68,18 @@ def score_results(data: str | Path, split: str | None, results_path: str | Path,
     ``against``: a second results CSV, scored the same way and compared target by target
     (``"comparison"``). Raises ValueError (malformed CSV, targets outside the split or the models) or
     FileNotFoundError."""
-    out = _score_one(data, split, results_path, targets_path, models, vsd, progress)
+    out, (hits_a, valid) = _score_one(data, split, results_path, targets_path, models, vsd, progress)
     if against is not None:
-        other = _score_one(data, split, against, targets_path, models, "off", progress)
-        keys_a, keys_b = out.pop("_keys"), other.pop("_keys")
+        other, (hits_b, _) = _score_one(data, split, against, targets_path, models, "off", progress)
         cmp = {"results_a": str(results_path), "results_b": str(against), "metric": "ADD(-S)@0.1d",
-               **significance.paired_comparison(keys_a["hits"], keys_b["hits"], keys_a["valid"])}
+               **significance.paired_comparison(hits_a, hits_b, valid)}
         cmp["ar_mssd_b"], cmp["ar_mspd_b"] = other["ar_mssd"], other["ar_mspd"]
         out["comparison"] = cmp
-    out.pop("_keys", None)
     return out
 
 
-def _score_one(data, split, results_path, targets_path, models, vsd, progress) -> dict:
+def _score_one(data, split, results_path, targets_path, models, vsd, progress) -> tuple[dict, tuple[set, set]]:
+    """One file's summary, and the keys of the valid GT it gets within 0.1 d and of all valid GT."""
     from crt6d.model.data.bop import BopDataset, read_models_info
 
     rows = results.read_results(results_path, check_times=True)  # a malformed file fails first
@@ -105,8 +104,7 @@ def _score_one(data, split, results_path, targets_path, models, vsd, progress) -
                                     R=e.R, t=e.t, time=e.time) for i, e in enumerate(kept)]
     sc = scoring.bop_scores(ests, st.gts, st.targets, objs,
                             lambda e, g: {n: v[0] for n, v in pair_err[(e.req, g.gt_id)].items()}, hit_keys=True)
-    n_valid = len(sc.get("valid_gt_keys", ()))
-    ci = {k: [round(x, 6) for x in significance.wilson_interval(len(h), n_valid)]
+    ci = {k: [round(x, 6) for x in significance.wilson_interval(len(h), sc["n_valid_gt"])]
           for k, h in sc.get("add_s_hit_keys", {}).items()}
 
     errors = []
@@ -123,7 +121,7 @@ def _score_one(data, split, results_path, targets_path, models, vsd, progress) -
     def fr(d):
         return {k: (fr(v) if isinstance(v, dict) else _num(v)) for k, v in d.items()}
 
-    return {
+    summary = {
         "results": str(results_path),
         "data": str(ds.split_root),
         "split": split,
@@ -147,8 +145,8 @@ def _score_one(data, split, results_path, targets_path, models, vsd, progress) -
                  "thresholds px at a 640-wide image, ADD(-S) thresholds x diameter; errors: mssd, ad in mm, "
                  "mspd in px x 640/width, null = inf (centres at least one diameter apart: the toolkit's shortcut)",
         "errors": errors,
-        "_keys": {"hits": sc.get("add_s_hit_keys", {}).get("0.1", set()), "valid": sc.get("valid_gt_keys", set())},
     }
+    return summary, (sc.get("add_s_hit_keys", {}).get("0.1", set()), sc.get("valid_gt_keys", set()))
 
 
 def format_table(s: dict) -> str:
