@@ -9,6 +9,7 @@ no OpenGL) must hit the posed model exactly where the mask says so, at the depth
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import cv2
@@ -194,16 +195,20 @@ def test_labels_procedural(tiny):
     assert stats["visible"] >= 6 and stats["vertices"] > 1000
 
 
-def test_deterministic_across_workers(tiny, tmp_path):
-    other = tmp_path / "b"
-    assert main(["--out", str(other), "--scenes", "2", "--images-per-scene", "2", "--seed", "7",
-                 "--width", "320", "--height", "240", "--workers", "2", "--no-progress"]) == 0
-    root = Path(tiny.out)
+def _assert_same_files(root: Path, other: Path) -> None:
+    """Both dataset folders hold the same files, byte for byte (synth_config.json aside: it names the folder)."""
     files = sorted(p.relative_to(root) for p in root.rglob("*") if p.is_file() and p.name != "synth_config.json")
     assert files == sorted(p.relative_to(other) for p in other.rglob("*")
                            if p.is_file() and p.name != "synth_config.json")
     for rel in files:
         assert (root / rel).read_bytes() == (other / rel).read_bytes(), rel
+
+
+def test_deterministic_across_workers(tiny, tmp_path):
+    other = tmp_path / "b"
+    assert main(["--out", str(other), "--scenes", "2", "--images-per-scene", "2", "--seed", "7",
+                 "--width", "320", "--height", "240", "--workers", "2", "--no-progress"]) == 0
+    _assert_same_files(Path(tiny.out), other)
 
 
 def test_other_seed_differs(tiny, tmp_path):
@@ -370,3 +375,31 @@ def test_upright_drop_stands_on_its_base():
 def test_synth_config_rejects_bad_upright_fraction(tmp_path):
     with pytest.raises(ValueError, match="upright_fraction"):
         SynthConfig(out=str(tmp_path), upright_fraction=1.5)
+
+
+def test_recorded_drops_replay_to_the_same_dataset(tiny, tmp_path, monkeypatch):
+    """Drops recorded with pybullet, then replayed with pybullet made unimportable: every file the same."""
+    drops = tmp_path / "drops"
+    assert main(["--record-drops", str(drops), "--scenes", "2", "--images-per-scene", "2", "--seed", "7",
+                 "--width", "320", "--height", "240", "--workers", "1", "--no-progress"]) == 0
+    assert sorted(p.name for p in drops.iterdir()) == ["000000.json", "000001.json"]
+    monkeypatch.setitem(sys.modules, "pybullet", None)  # `import pybullet` now raises ImportError
+    other = tmp_path / "replayed"
+    assert main(["--out", str(other), "--drops", str(drops), "--scenes", "2", "--images-per-scene", "2",
+                 "--seed", "7", "--width", "320", "--height", "240", "--workers", "1", "--no-progress"]) == 0
+    _assert_same_files(Path(tiny.out), other)
+
+
+def test_recorded_drops_refuse_other_options(tiny, tmp_path, capsys):
+    drops = tmp_path / "drops"
+    assert main(["--record-drops", str(drops), "--scenes", "1", "--images-per-scene", "1", "--seed", "7",
+                 "--workers", "1", "--no-progress"]) == 0
+    with pytest.raises(ValueError, match="scene 0 was recorded for other bodies"):  # another seed's scene
+        main(["--out", str(tmp_path / "x"), "--drops", str(drops), "--scenes", "1", "--images-per-scene", "1",
+              "--seed", "8", "--width", "320", "--height", "240", "--workers", "1", "--no-progress"])
+    with pytest.raises(FileNotFoundError, match="no recorded drop for scene 1"):
+        main(["--out", str(tmp_path / "y"), "--drops", str(drops), "--scenes", "1", "--scene-offset", "1",
+              "--images-per-scene", "1", "--seed", "7", "--width", "320", "--height", "240", "--workers", "1",
+              "--no-progress"])
+    assert main(["--out", str(tmp_path / "z"), "--drops", str(tmp_path / "absent"), "--no-progress"]) == 2
+    assert "--drops" in capsys.readouterr().err

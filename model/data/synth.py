@@ -29,6 +29,11 @@ truncated part counted in ``px_count_all`` / ``bbox_obj`` as BOP's calc_gt_info 
 = pixels where the instance wins the depth test of the full scene (exact; BOP estimates it from depth
 with a 15 mm tolerance), depth = camera z of the visible surface.
 
+Without pybullet (it has no wheels for some Pythons), record the drops where it is installed and render
+them elsewhere: ``crt6d synth ... --record-drops DIR`` writes each scene's resting poses (seconds a
+scene, no images), ``crt6d synth ... --drops DIR`` (same models, seed, scenes and options) renders from
+them; see ``drops``.
+
 Determinism: scene content is drawn from ``SeedSequence([seed, scene_id])`` and each image from
 ``SeedSequence([seed, scene_id, im_id])``; the number of workers does not change any file.
 """
@@ -48,6 +53,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from crt6d.model.data.drops import DropRecorded, NullRenderer, drop_path, recording_drop, replaying_drop
 from crt6d.model.data.mesh import Mesh, read_ply
 from crt6d.model.data.procedural import procedural_objects, write_procedural_models
 from crt6d.model.data.render import Renderer
@@ -55,7 +61,7 @@ from crt6d.model.data.synth_scene import Scene, build_scene, sample_camera, samp
 from crt6d.model.data.synth_sensor import SensorParams, apply_sensor
 from crt6d.model.data.synth_textures import PhotoSource
 
-__all__ = ["Camera", "SynthConfig", "load_objects", "generate", "render_scene", "main"]
+__all__ = ["Camera", "SynthConfig", "load_objects", "generate", "record_drops", "render_scene", "main"]
 
 # LM-O / Kinect-like intrinsics at 640x480 (BOP lmo camera.json)
 _LMO_K = (572.4114, 0.0, 325.2611, 0.0, 573.57043, 242.04899, 0.0, 0.0, 1.0)
@@ -119,6 +125,7 @@ class SynthConfig:
     backgrounds: str | None = None  # folder of photographs for backgrounds / textures (None: procedural)
     photo_fraction: float = 0.5     # share of textures that are photo crops when ``backgrounds`` is set
     upright_fraction: float = 0.5   # share of targets dropped standing upright (model +z up), the rest tumbling
+    drops: str | None = None        # folder of recorded drops (``drops``) to replay instead of running pybullet
 
     def __post_init__(self) -> None:
         if self.scenes < 1 or self.images_per_scene < 1:
@@ -182,10 +189,16 @@ def _bbox(mask: np.ndarray) -> list[int]:
 _STATE: dict = {}
 
 
-def _state(cfg: SynthConfig) -> tuple[Renderer, dict[int, Mesh]]:
+def _photos(cfg: SynthConfig) -> PhotoSource | None:
+    """The process's photo source for ``cfg.backgrounds`` (loaded once per folder)."""
     if "photos" not in _STATE or _STATE.get("photos_key") != cfg.backgrounds:
         _STATE["photos"] = PhotoSource(cfg.backgrounds) if cfg.backgrounds else None
         _STATE["photos_key"] = cfg.backgrounds
+    return _STATE["photos"]
+
+
+def _state(cfg: SynthConfig) -> tuple[Renderer, dict[int, Mesh]]:
+    _photos(cfg)
     key = (cfg.models, cfg.camera.width, cfg.camera.height, cfg.ssaa)
     if _STATE.get("key") != key:
         if "renderer" in _STATE:
@@ -221,8 +234,9 @@ def render_scene(cfg: SynthConfig, scene_id: int) -> dict:
     """Generate scene ``scene_id`` into ``cfg.out``; -> {"scene_id", "targets": [(im_id, obj_id, n)]}."""
     ren, meshes = _state(cfg)
     rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, scene_id]))
-    scene = build_scene(rng, ren, meshes, cfg.targets_range, cfg.distractors_range, _STATE["photos"],
-                        cfg.photo_fraction, cfg.upright_fraction)
+    kw = {"drop": replaying_drop(drop_path(cfg.drops, scene_id), scene_id)} if cfg.drops else {}
+    scene = build_scene(rng, ren, meshes, cfg.targets_range, cfg.distractors_range, _photos(cfg),
+                        cfg.photo_fraction, cfg.upright_fraction, **kw)
     sdir = Path(cfg.out) / f"{scene_id:06d}"
     for sub in ("rgb", "depth", "mask", "mask_visib"):
         (sdir / sub).mkdir(parents=True, exist_ok=True)
@@ -281,8 +295,65 @@ def _render_image(cfg: SynthConfig, ren: Renderer, scene: Scene, rng: np.random.
 # driver
 
 
-def _run(args: tuple[SynthConfig, int]) -> dict:
-    return render_scene(*args)
+def record_scene_drop(cfg: SynthConfig, scene_id: int, folder: str) -> str:
+    """Run scene ``scene_id``'s physics drop alone and write it to ``folder`` (no EGL, no images)."""
+    if _STATE.get("drop_models") != cfg.models:
+        _STATE["drop_meshes"], _ = load_objects(cfg.models)
+        _STATE["drop_models"] = cfg.models
+    rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, scene_id]))
+    path = drop_path(folder, scene_id)
+    try:
+        build_scene(rng, NullRenderer(), _STATE["drop_meshes"], cfg.targets_range, cfg.distractors_range,
+                    _photos(cfg), cfg.photo_fraction, cfg.upright_fraction, drop=recording_drop(path, scene_id))
+    except DropRecorded:
+        return str(path)
+    raise RuntimeError(f"scene {scene_id}: the scene was built without a physics drop")
+
+
+def _call(job: tuple) -> object:
+    fn, args = job
+    return fn(*args)
+
+
+def _map_scenes(fn, jobs: list[tuple], workers: int, bar, step: int) -> list:
+    """``fn(*args)`` for every ``args`` of ``jobs`` in ``workers`` spawned processes (in-process for one),
+    advancing ``bar`` by ``step`` per job."""
+    if workers <= 1:
+        results = []
+        for args in jobs:
+            results.append(fn(*args))
+            bar.update(step)
+        return results
+    import multiprocessing as mp
+
+    n_proc = min(workers, len(jobs))
+    # llvmpipe starts one raster thread per core in every process; split the cores instead
+    lp_threads = os.environ.get("LP_NUM_THREADS")
+    if lp_threads is None:
+        os.environ["LP_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) // n_proc))
+    try:
+        pool = mp.get_context("spawn").Pool(n_proc)
+    finally:
+        if lp_threads is None:
+            os.environ.pop("LP_NUM_THREADS", None)
+    results = []
+    with pool:
+        for res in pool.imap_unordered(_call, [(fn, args) for args in jobs]):
+            results.append(res)
+            bar.update(step)
+    return results
+
+
+def record_drops(cfg: SynthConfig, folder: str, workers: int = 2, progress: bool = True) -> dict:
+    """Record the physics drop of every scene of ``cfg`` into ``folder`` (see ``drops``)."""
+    from tqdm import tqdm
+
+    Path(folder).mkdir(parents=True, exist_ok=True)
+    scene_ids = list(range(cfg.scene_offset, cfg.scene_offset + cfg.scenes))
+    t0 = time.perf_counter()
+    with tqdm(total=len(scene_ids), unit="scene", desc="drops", disable=not progress, file=sys.stderr) as bar:
+        _map_scenes(record_scene_drop, [(cfg, s, folder) for s in scene_ids], workers, bar, 1)
+    return {"scenes": len(scene_ids), "seconds": time.perf_counter() - t0}
 
 
 def generate(cfg: SynthConfig, workers: int = 2, progress: bool = True) -> dict:
@@ -302,29 +373,8 @@ def generate(cfg: SynthConfig, workers: int = 2, progress: bool = True) -> dict:
     from tqdm import tqdm
 
     bar = tqdm(total=total, unit="img", desc="synth", disable=not progress, file=sys.stderr)
-    results = []
     t0 = time.perf_counter()
-    if workers <= 1:
-        for sid in scene_ids:
-            results.append(render_scene(cfg, sid))
-            bar.update(cfg.images_per_scene)
-    else:
-        import multiprocessing as mp
-
-        n_proc = min(workers, len(scene_ids))
-        # llvmpipe starts one raster thread per core in every process; split the cores instead
-        lp_threads = os.environ.get("LP_NUM_THREADS")
-        if lp_threads is None:
-            os.environ["LP_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) // n_proc))
-        try:
-            pool = mp.get_context("spawn").Pool(n_proc)
-        finally:
-            if lp_threads is None:
-                os.environ.pop("LP_NUM_THREADS", None)
-        with pool:
-            for res in pool.imap_unordered(_run, [(cfg, s) for s in scene_ids]):
-                results.append(res)
-                bar.update(cfg.images_per_scene)
+    results = _map_scenes(render_scene, [(cfg, s) for s in scene_ids], workers, bar, cfg.images_per_scene)
     bar.close()
     elapsed = time.perf_counter() - t0
     rows = []
@@ -344,7 +394,8 @@ def _parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--models", default="procedural",
                    help="BOP models folder (obj_XXXXXX.ply + models_info.json) or 'procedural' (default)")
-    p.add_argument("--out", required=True, help="output dataset folder (scenes are written directly in it)")
+    p.add_argument("--out", help="output dataset folder (scenes are written directly in it); required unless "
+                                 "--record-drops is given")
     p.add_argument("--scenes", type=int, default=10)
     p.add_argument("--images-per-scene", type=int, default=20)
     p.add_argument("--seed", type=int, default=0)
@@ -364,12 +415,23 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--upright-fraction", type=float, default=0.5,
                    help="share of targets dropped standing upright (model +z up, random yaw, tilt <= 10 deg; one "
                         "that cannot stand falls over), the rest from random orientations (default 0.5)")
+    p.add_argument("--record-drops", metavar="DIR",
+                   help="only run each scene's physics drop (pybullet) and write it to DIR, one JSON per scene; "
+                        "no images. Render them later, on a machine without pybullet, with --drops DIR")
+    p.add_argument("--drops", metavar="DIR",
+                   help="replay the drops recorded in DIR (same models, seed, scenes and options) instead of "
+                        "running pybullet")
     p.add_argument("--no-progress", action="store_true")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if args.record_drops and args.drops:
+        parser.error("--record-drops and --drops exclude each other")
+    if not args.out and not args.record_drops:
+        parser.error("--out is required (unless --record-drops is given)")
     cam = Camera.from_json(args.camera) if args.camera else Camera()
     if args.width or args.height:
         w = args.width or round(cam.width * args.height / cam.height)
@@ -377,11 +439,14 @@ def main(argv: list[str] | None = None) -> int:
         cam = cam.resized(w, h)
     models = args.models if args.models == "procedural" else str(Path(args.models).resolve())
     try:
-        cfg = SynthConfig(out=str(Path(args.out).resolve()), models=models, scenes=args.scenes,
+        cfg = SynthConfig(out=str(Path(args.out or args.record_drops).resolve()), models=models, scenes=args.scenes,
                           images_per_scene=args.images_per_scene, seed=args.seed, scene_offset=args.scene_offset,
                           camera=cam, depth_scale=args.depth_scale, ssaa=args.ssaa, rgb_ext=args.rgb_format,
                           backgrounds=str(Path(args.backgrounds).resolve()) if args.backgrounds else None,
-                          photo_fraction=args.photo_fraction, upright_fraction=args.upright_fraction)
+                          photo_fraction=args.photo_fraction, upright_fraction=args.upright_fraction,
+                          drops=str(Path(args.drops).resolve()) if args.drops else None)
+        if cfg.drops and not Path(cfg.drops).is_dir():
+            raise FileNotFoundError(f"--drops: {args.drops} is not a folder")
         if cfg.backgrounds:
             PhotoSource(cfg.backgrounds)  # fail early, in the parent
         if cfg.models != "procedural":
@@ -389,6 +454,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as e:
         print(f"crt6d synth: {e}", file=sys.stderr)
         return 2
+    if args.record_drops:
+        stats = record_drops(cfg, args.record_drops, workers=args.workers, progress=not args.no_progress)
+        print(f"recorded {stats['scenes']} drops in {args.record_drops} in {stats['seconds']:.1f} s")
+        return 0
     stats = generate(cfg, workers=args.workers, progress=not args.no_progress)
     print(f"wrote {stats['images']} images to {cfg.out} in {stats['seconds']:.1f} s "
           f"({stats['images_per_second']:.2f} images/s, {args.workers} worker(s))")

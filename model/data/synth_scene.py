@@ -59,11 +59,12 @@ class Scene:
 def build_scene(rng: np.random.Generator, ren: Renderer, meshes: dict[int, Mesh],
                 targets_range: tuple[int, int] | None, distractors_range: tuple[int, int],
                 photos: PhotoSource | None = None, photo_fraction: float = 0.5,
-                upright_fraction: float = 0.0) -> Scene:
+                upright_fraction: float = 0.0, drop=drop_objects) -> Scene:
     """Draw a scene (see the module docstring); target meshes must be uploaded as ``obj/<id>``.
     With ``photos`` each background, table, wall and distractor texture is a crop of a real photo
     with probability ``photo_fraction`` (else procedural). Each target starts its drop standing upright
-    (model +z up, random yaw) with probability ``upright_fraction``, else at a random orientation."""
+    (model +z up, random yaw) with probability ``upright_fraction``, else at a random orientation.
+    ``drop``: the physics drop (``physics.drop_objects``, or a recorded one from ``drops``)."""
     obj_ids = sorted(meshes)
     lo, hi = targets_range or (min(3, len(obj_ids)), min(len(obj_ids), 10))
     n_t = int(rng.integers(lo, hi + 1))
@@ -78,7 +79,7 @@ def build_scene(rng: np.random.Generator, ren: Renderer, meshes: dict[int, Mesh]
     upright = None
     if upright_fraction > 0:  # no draw at 0: earlier seeds render as before
         upright = [bool(rng.random() < upright_fraction) for _ in targets] + [False] * n_d
-    poses_w = drop_objects(vsets, rng, spread=spread, upright=upright)
+    poses_w = drop(vsets, rng, spread=spread, upright=upright)
     t_pos = np.array([poses_w[i][:3, 3] + poses_w[i][:3, :3] @ (0.5 * (vsets[i].min(0) + vsets[i].max(0)))
                       for i in range(len(targets))])
     centre = t_pos.mean(axis=0)
