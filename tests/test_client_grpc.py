@@ -140,7 +140,9 @@ def test_unary_roundtrip_and_deadline_propagation(fake):
     assert list(msg.camera.k) == K.ravel().tolist()
     assert msg.options.iterations == 2 and msg.options.trace and msg.options.trace_keypoints
     assert 0 < msg.options.deadline_ms <= 5000
-    assert remaining is not None and 0 < remaining <= 5.0  # the gRPC deadline is set too
+    # the gRPC deadline is set too; gRPC core may round the grpc-timeout header up, so the server can see
+    # a few ms more than the client asked for (5.0096 s has been seen)
+    assert remaining is not None and 0 < remaining <= 5.1
     assert list(msg.detections[0].initial_pose.t) == [1, 2, 300] and msg.detections[0].score == 0.5
     p = resp.poses[0]
     assert p.obj_id == 5 and p.t[2] == 505 and p.score == 0.5 and p.R.shape == (3, 3)
