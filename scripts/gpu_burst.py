@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""A training burst on a borrowed GPU machine: pack on a CPU machine, render, train and evaluate on the GPU.
+"""A training burst on a short-lived, offline GPU machine: pack on a CPU machine, render, train and evaluate on the GPU.
 
 The GPU machine this is written for runs one command of at most ~10 minutes, reaches no package registry,
 has PyTorch, timm, OpenCV and SciPy but no pydantic, moderngl or pybullet (its Python, 3.12, has no
