@@ -61,15 +61,15 @@ GL_DEBS = ["libegl1", "libglvnd0", "libopengl0", "libgl1", "libglx0", "libgles2"
 TREE_LIMIT = 64 * 2**20
 PART_BYTES = 16 * 2**20 - 2**16
 TRAIN_IMAGES_PER_SCENE = 8
+# the depth-weighted recipe of docs/training.md at a GPU batch; each recipe adds its start and lr
+_TRAIN = ["--optim", "adamw", "--lambda-schedule", "constant", "--aux", "1", "--refine-from-gt", "0.2",
+          "--perturb", "20", "0.06", "0.12", "--perturb-min-scale", "0.1", "--gamma-weights", "1", "1", "5",
+          "--batch", "64"]
 RECIPES = {
-    # the bundled model fine-tuned: the depth-weighted recipe of docs/training.md at a GPU batch
-    "finetune": ["--init", str(BUNDLE), "--optim", "adamw", "--lr", "2e-4", "--lambda-schedule", "constant",
-                 "--aux", "1", "--refine-from-gt", "0.2", "--perturb", "20", "0.06", "0.12",
-                 "--perturb-min-scale", "0.1", "--gamma-weights", "1", "1", "5", "--batch", "64"],
+    # the bundled model fine-tuned
+    "finetune": ["--init", str(BUNDLE), "--lr", "2e-4", *_TRAIN],
     # ImageNet EfficientNet-Lite0 with its stem and blocks 0-3 frozen, trained from there (pack with --lite0)
-    "lite0": ["--preset", "lite0", "--freeze-backbone-stages", "4", "--optim", "adamw", "--lr", "5e-4",
-              "--lambda-schedule", "constant", "--aux", "1", "--refine-from-gt", "0.2", "--perturb", "20", "0.06",
-              "0.12", "--perturb-min-scale", "0.1", "--gamma-weights", "1", "1", "5", "--batch", "64"],
+    "lite0": ["--preset", "lite0", "--freeze-backbone-stages", "4", "--lr", "5e-4", *_TRAIN],
 }
 
 
@@ -134,6 +134,12 @@ def run(log: Log, cmd: list[str], timeout: float | None = None, env: dict | None
     return rc
 
 
+def synth(models: Path, backgrounds: Path, seed: int, upright: float, workers: int, *args: str) -> list[str]:
+    """``crt6d synth`` on the burst's models and photos (the options its drops are recorded and replayed with)."""
+    return crt6d("synth", "--models", str(models), "--seed", str(seed), "--backgrounds", str(backgrounds),
+                 "--upright-fraction", str(upright), "--workers", str(workers), "--no-progress", *args)
+
+
 def tree_bytes() -> int:
     """Bytes of what travels with the working tree: tracked files and untracked files git does not ignore."""
     names = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"], cwd=ROOT,
@@ -170,9 +176,8 @@ def _resize_photos(src: Path, dst: Path, max_side: int) -> int:
 
 def _record(log: Log, pack: Path, name: str, seed: int, scenes: int, upright: float, workers: int) -> None:
     folder = pack / f"drops_{name}"
-    rc = run(log, crt6d("synth", "--models", str(pack / "lmo" / "models"), "--record-drops", str(folder),
-                        "--scenes", str(scenes), "--seed", str(seed), "--backgrounds", str(pack / "backgrounds"),
-                        "--upright-fraction", str(upright), "--workers", str(workers), "--no-progress"))
+    rc = run(log, synth(pack / "lmo" / "models", pack / "backgrounds", seed, upright, workers,
+                        "--record-drops", str(folder), "--scenes", str(scenes)))
     if rc:
         raise SystemExit(f"pack: recording the {name} drops failed ({rc})")
     with tarfile.open(pack / f"drops_{name}.tar.gz", "w:gz") as tar:
@@ -316,12 +321,17 @@ def _egl_env(log: Log, env: dict) -> dict:
     raise SystemExit("run: no EGL context (see burst.log)")
 
 
+def _log_rows(log_csv: Path) -> list[dict]:
+    """The rows of a training log (none when it is missing)."""
+    if not log_csv.is_file():
+        return []
+    with open(log_csv, newline="") as f:
+        return list(csv.DictReader(f))
+
+
 def _read_rate(log_csv: Path) -> float:
     """Median crops/s of the last logged steps of a training log (0 when none)."""
-    try:
-        rows = list(csv.DictReader(open(log_csv)))
-    except FileNotFoundError:
-        return 0.0
+    rows = _log_rows(log_csv)
     rates = sorted(float(r["crops_per_s"]) for r in rows[-5:] if r.get("crops_per_s"))
     return rates[len(rates) // 2] if rates else 0.0
 
@@ -381,15 +391,14 @@ def cmd_run(a: argparse.Namespace) -> int:
             tar.extractall(work, filter="data") if sys.version_info >= (3, 12) else tar.extractall(work)
     models = pack / "lmo" / "models"
     bg = pack / "backgrounds"
-    upright = str(manifest["upright_fraction"])
+    upright = manifest["upright_fraction"]
 
     # 1. render: validation set first, then training scenes in chunks until the render share is used
     val_scenes = 1 if dry else manifest["val_scenes"]
     val_ipc = 1 if dry else manifest["val_images_per_scene"]
-    rc = run(log, crt6d("synth", "--models", str(models), "--out", str(work / "val"), "--scenes", str(val_scenes),
-                        "--images-per-scene", str(val_ipc), "--seed", str(manifest["val_seed"]),
-                        "--rgb-format", "jpg", "--backgrounds", str(bg), "--upright-fraction", upright,
-                        "--drops", str(work / "drops_val"), "--workers", str(workers), "--no-progress"),
+    rc = run(log, synth(models, bg, manifest["val_seed"], upright, workers, "--out", str(work / "val"),
+                        "--scenes", str(val_scenes), "--images-per-scene", str(val_ipc), "--rgb-format", "jpg",
+                        "--drops", str(work / "drops_val")),
              timeout=budget * 0.2, env=env)
     if rc:
         raise SystemExit(f"run: rendering the validation set failed ({rc}); see burst.log")
@@ -404,10 +413,9 @@ def cmd_run(a: argparse.Namespace) -> int:
         if n < 1 or (per_scene and n < min(workers, total - done)):  # a chunk that would not fill the workers
             break
         t = time.monotonic()
-        rc = run(log, crt6d("synth", "--models", str(models), "--out", str(work / "train"), "--scenes", str(n),
-                            "--scene-offset", str(done), "--images-per-scene", str(ipc), "--rgb-format", "jpg", "--seed",
-                            str(manifest["train_seed"]), "--backgrounds", str(bg), "--upright-fraction", upright,
-                            "--drops", str(work / "drops_train"), "--workers", str(workers), "--no-progress"),
+        rc = run(log, synth(models, bg, manifest["train_seed"], upright, workers, "--out", str(work / "train"),
+                            "--scenes", str(n), "--scene-offset", str(done), "--images-per-scene", str(ipc),
+                            "--rgb-format", "jpg", "--drops", str(work / "drops_train")),
                  timeout=max(30.0, budget * 0.6 - log.elapsed()), env=env)
         if rc:
             if done == 0:
@@ -453,7 +461,7 @@ def cmd_run(a: argparse.Namespace) -> int:
     if rc:
         log(f"training stopped with {rc}; evaluating its last checkpoint")
     ckpt = run_dir / "model.safetensors"
-    rows = list(csv.DictReader(open(run_dir / "log.csv"))) if (run_dir / "log.csv").is_file() else []
+    rows = _log_rows(run_dir / "log.csv")
     if rows:
         last = rows[-1]
         log("last logged step: " + ", ".join(f"{k} {last[k]}" for k in ("step", "lr", "loss", "crops_per_s")))
@@ -482,7 +490,8 @@ def cmd_run(a: argparse.Namespace) -> int:
                 cmd += ["--split", split]
             if dry:
                 cmd += ["--max-images", "1"]
-            (out / "eval.txt").open("a").write(f"\n== {label} model on {name}\n")
+            with open(out / "eval.txt", "a") as f:
+                f.write(f"\n== {label} model on {name}\n")
             left = budget + 45.0 - log.elapsed()
             if left < 10:
                 summary["results"][f"{label}/{name}"] = {"rc": "skipped: no time left"}

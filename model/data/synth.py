@@ -197,18 +197,25 @@ def _photos(cfg: SynthConfig) -> PhotoSource | None:
     return _STATE["photos"]
 
 
+def _meshes(cfg: SynthConfig) -> dict[int, Mesh]:
+    """The process's target meshes for ``cfg.models`` (loaded once per models folder)."""
+    if _STATE.get("meshes_key") != cfg.models:
+        _STATE["meshes"], _ = load_objects(cfg.models)
+        _STATE["meshes_key"] = cfg.models
+    return _STATE["meshes"]
+
+
 def _state(cfg: SynthConfig) -> tuple[Renderer, dict[int, Mesh]]:
-    _photos(cfg)
+    meshes = _meshes(cfg)
     key = (cfg.models, cfg.camera.width, cfg.camera.height, cfg.ssaa)
     if _STATE.get("key") != key:
         if "renderer" in _STATE:
             _STATE["renderer"].release()
-        meshes, _ = load_objects(cfg.models)
         ren = Renderer(cfg.camera.width, cfg.camera.height, ssaa=cfg.ssaa)
         for oid, m in meshes.items():
             ren.add_mesh(f"obj/{oid}", m)
-        _STATE.update(key=key, renderer=ren, meshes=meshes)
-    return _STATE["renderer"], _STATE["meshes"]
+        _STATE.update(key=key, renderer=ren)
+    return _STATE["renderer"], meshes
 
 
 def _imwrite(path: Path, img: np.ndarray) -> None:
@@ -297,13 +304,10 @@ def _render_image(cfg: SynthConfig, ren: Renderer, scene: Scene, rng: np.random.
 
 def record_scene_drop(cfg: SynthConfig, scene_id: int, folder: str) -> str:
     """Run scene ``scene_id``'s physics drop alone and write it to ``folder`` (no EGL, no images)."""
-    if _STATE.get("drop_models") != cfg.models:
-        _STATE["drop_meshes"], _ = load_objects(cfg.models)
-        _STATE["drop_models"] = cfg.models
     rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, scene_id]))
     path = drop_path(folder, scene_id)
     try:
-        build_scene(rng, NullRenderer(), _STATE["drop_meshes"], cfg.targets_range, cfg.distractors_range,
+        build_scene(rng, NullRenderer(), _meshes(cfg), cfg.targets_range, cfg.distractors_range,
                     _photos(cfg), cfg.photo_fraction, cfg.upright_fraction, drop=recording_drop(path, scene_id))
     except DropRecorded:
         return str(path)
