@@ -224,3 +224,45 @@ def test_eval_init_gt_noise_refine_only(ckpt, tiny_bop, capsys):
     assert a["iterations"]["0"]["overall"]["2deg2cm"] < 100.0
     assert a["iterations"] == b["iterations"]
     assert run.main(base + ["--init-gt-noise", "1", "-1", "0"]) == 2
+
+
+def test_eval_hold_from_truth_counts_the_drift(ckpt, tiny_bop, monkeypatch, capsys):
+    """hold_from_truth starts each crop from its exact true pose: with a stand-in network that returns
+    its start at iteration 0 and then shifts it sideways by 0.06, 2 and 3 diameters, the targets
+    within 0.1 d are 100 / 100 / 0 / 0 %, the depth drift stays 0 and the rotation drift 0."""
+    objects = ckpt[1]
+    diam = {int(o): float(d) for o, d in zip(objects.obj_ids, objects.diameters)}
+    real_run = run.run_model
+
+    def drifting(core, images, requests, n_iter, batch, progress):
+        if any(r.init_R is None for r in requests):  # the main pass: the real (random) network
+            return real_run(core, images, requests, n_iter, batch, progress)
+        T = (n_iter if n_iter is not None else 3) + 1
+        R = np.stack([np.stack([r.init_R] * T) for r in requests])
+        shift = [0.0, 0.06, 2.0, 3.0]
+        t = np.stack([np.stack([r.init_t + [shift[k] * diam[r.obj_id], 0.0, 0.0] for k in range(T)])
+                      for r in requests])
+        return run.Predictions(R, t, {(r.scene_id, r.im_id): 0.01 for r in requests},
+                               {(r.scene_id, r.im_id): (W, H) for r in requests})
+
+    monkeypatch.setattr(run, "run_model", drifting)
+    base = ["--checkpoint", str(ckpt[0]), "--data", str(tiny_bop), "--split", "test", "--no-vsd"]
+    s = _run(base, capsys)
+    hold = s["hold_from_truth"]["iterations"]
+    assert [hold[str(i)]["add_s_0.1d"] for i in range(4)] == [100.0, 100.0, 0.0, 0.0]
+    assert all(hold[str(i)]["n"] == 4 for i in range(4))
+    assert all(abs(hold[str(i)]["median_depth_drift_pct"]) < 1e-6 for i in range(4))
+    assert all(hold[str(i)]["median_rotation_drift_deg"] < 1e-3 for i in range(4))
+    # the table prints the figure; --no-hold and refine-only evaluations leave it out
+    assert run.main(base + ["--no-progress"]) == 0
+    assert "started from the true pose" in capsys.readouterr().out
+    assert _run(base + ["--no-hold"], capsys)["hold_from_truth"] is None
+    assert _run(base + ["--init-gt-noise", "0", "0", "0"], capsys)["hold_from_truth"] is None
+
+
+def test_eval_hold_from_truth_real_network_starts_at_the_truth(ckpt, tiny_bop, capsys):
+    s = _run(["--checkpoint", str(ckpt[0]), "--data", str(tiny_bop), "--split", "test", "--no-vsd"], capsys)
+    hold = s["hold_from_truth"]["iterations"]
+    assert sorted(hold) == ["0", "1", "2", "3"]
+    assert hold["0"]["add_s_0.1d"] == 100.0 and hold["0"]["median_depth_drift_pct"] < 1e-6
+    assert all(0.0 <= d["add_s_0.1d"] <= 100.0 for d in hold.values())

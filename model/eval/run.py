@@ -17,6 +17,9 @@ What is measured (docs/architecture.md#evaluation; definitions in :mod:`metrics`
 - Ceilings: ADD(-S)@0.1d with the true depth (on the estimated ray), the true translation or the
   true rotation put into the estimates, the targets whose depth alone is within 0.1 d, and the median
   relative depth error (:func:`scoring.error_ceilings`): which part of the pose fails the targets.
+- Hold from the truth (``hold_from_truth``, GT boxes, on by default, ``--no-hold`` skips it): a second
+  pass that starts every crop from its exact true pose and counts per iteration the targets still
+  within 0.1 d, with the median rotation and depth drift: whether a right start stays right.
 
 All numbers are percentages. Boxes: ``--boxes gt`` crops every valid target GT instance from its
 ``bbox_visib`` (optionally jittered, seeded; score 1), ``--boxes FILE`` uses a BOP-style detection file
@@ -80,6 +83,7 @@ class EvalConfig:
     progress: bool = True
     vsd: str = "auto"  # auto | off
     init_gt_noise: tuple[float, float, float] | None = None  # (deg, crop sides, log-depth) sigmas
+    hold: bool = True  # with GT boxes: also refine from the true pose ("a right start stays right")
 
 
 def jitter_bbox(bbox, f: float, rng: np.random.Generator) -> tuple[float, float, float, float]:
@@ -459,6 +463,38 @@ def bop_errors(requests, preds: Predictions, st: SplitTargets, objs: dict[int, O
     return errors, info
 
 
+def hold_from_truth(core, images: dict, requests: Sequence[CropRequest], groups_gt: dict, objs: dict,
+                    n_iter: int | None, batch: int, progress: bool) -> dict:
+    """"A right start stays right": refine every GT-box crop from its exact ground-truth pose
+    (iteration 0 = the truth, so 100 % by construction) and count, per iteration, the targets still
+    within 0.1 d (and 0.05 d) ADD(-S), with the median drift from the truth: rotation (deg, over the
+    objects without symmetries, whose plain rotation error is meaningful) and relative depth
+    (|t_z / t_z,gt - 1|, %, all objects). A refiner that contracts toward the
+    truth keeps these at 100 % and 0; one whose updates are noise walks away step by step."""
+    reqs = init_from_noisy_gt(requests, groups_gt, images, core.input_size, (0.0, 0.0, 0.0), 0)
+    preds = run_model(core, images, reqs, n_iter, batch, progress)
+    n_it = preds.R.shape[1] if len(reqs) else (n_iter or 0) + 1
+    gt = {(g.scene_id, g.im_id, g.gt_id): g for gl in groups_gt.values() for g in gl}
+    per_iter = {}
+    for it in range(n_it):
+        ests_gt = defaultdict(list)
+        rot, dep = [], []
+        for i, r in enumerate(reqs):
+            e = IndexedEstimate(i, scene_id=r.scene_id, im_id=r.im_id, obj_id=r.obj_id, score=r.score,
+                                 R=preds.R[i, it], t=preds.t[i, it], time=0.0)
+            ests_gt[(r.scene_id, r.im_id, r.obj_id)].append((e, r.gt_id))
+            g = gt[(r.scene_id, r.im_id, r.gt_id)]
+            if not objs[r.obj_id].symmetric:
+                rot.append(metrics.re(preds.R[i, it], g.R))
+            dep.append(abs(float(preds.t[i, it][2]) / float(g.t[2]) - 1.0) * 100.0)
+        o = add_type_metrics(pair_estimates(ests_gt, groups_gt, objs), objs)["overall"]
+        per_iter[str(it)] = {"add_s_0.1d": o.get("add_s_0.1d"), "add_s_0.05d": o.get("add_s_0.05d"),
+                             "n": o.get("n", 0),
+                             "median_rotation_drift_deg": round(float(np.median(rot)), 3) if rot else None,
+                             "median_depth_drift_pct": round(float(np.median(dep)), 3) if dep else None}
+    return {"start": "ground truth (exact), GT boxes; iteration 0 is the start", "iterations": per_iter}
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="crt6d eval", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -473,6 +509,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="refine-only evaluation: start every crop from its GT pose perturbed by these sigmas "
                         "(rotation deg per axis, centre in crop sides, log depth), seeded by --seed; "
                         "iteration 0 is then the noisy start, e.g. 15 0.05 0.1")
+    p.add_argument("--no-hold", action="store_true",
+                   help="skip the second pass from the true pose (with --boxes gt the summary's hold_from_truth: "
+                        "the targets still within 0.1 d after each iteration when started right)")
     p.add_argument("--batch", type=int, default=16, help="crops per forward pass")
     p.add_argument("--device", default="cpu", help="torch device (auto, cpu, cuda, cuda:0)")
     p.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16", "fp16"),
@@ -580,6 +619,11 @@ def evaluate(cfg: EvalConfig, log=print) -> dict:
             results.write_results(cfg.out, ests, validate_name=False)
             csv_paths["final"] = str(cfg.out)
 
+    hold = None
+    if cfg.hold and cfg.boxes == "gt" and cfg.init_gt_noise is None and requests:
+        log("eval: second pass from the true pose (hold_from_truth; --no-hold skips it)")
+        hold = hold_from_truth(core, images, requests, groups_gt, objs, cfg.iterations, cfg.batch, cfg.progress)
+
     times = [v for v in image_time.values()]
     summary = {
         "checkpoint": str(cfg.checkpoint),
@@ -597,6 +641,7 @@ def evaluate(cfg: EvalConfig, log=print) -> dict:
         "iterations": per_iter,
         "final_iteration": n_iters - 1,
         "ar_vsd": vsd_info,
+        "hold_from_truth": hold,
         "results_csv": csv_paths,
         "time_per_image_s": {"mean": round(float(np.mean(times)), 6) if times else None,
                              "note": "crop + network share per image; no detector, no image decoding"},
@@ -629,6 +674,15 @@ def format_table(summary: dict) -> str:
         n = next(iter(summary["iterations"].values()))["overall"]["n"]
         lines.append(f"add_s_0.1d 95 % interval (Wilson, n = {n}): "
                      + "  ".join(f"{it}: {lo:.1f}-{hi:.1f}" for it, (lo, hi) in cis))
+    hold = summary.get("hold_from_truth")
+    if hold:
+        its = hold["iterations"]
+        lines.append("started from the true pose (hold_from_truth), per iteration: ADD(-S)@0.1d "
+                     + " / ".join(f"{d['add_s_0.1d']:.1f}" for d in its.values())
+                     + "; median drift rotation "
+                     + " / ".join("-" if d["median_rotation_drift_deg"] is None else f"{d['median_rotation_drift_deg']:.2f}"
+                                  for d in its.values())
+                     + " deg, depth " + " / ".join(f"{d['median_depth_drift_pct']:.2f}" for d in its.values()) + " %")
     ceil_cols = [*CEILING_KEYS, "median_depth_error"]
     first = next(iter(summary["iterations"].values()), {}).get("ceilings")
     if first:
@@ -665,7 +719,8 @@ def main(argv: list[str] | None = None) -> int:
                      device=args.device, precision=args.precision, out=args.out, csv_per_iteration=args.csv_per_iteration,
                      models=args.models, max_images=args.max_images,
                      progress=not args.no_progress, vsd="off" if args.no_vsd else "auto",
-                     init_gt_noise=tuple(args.init_gt_noise) if args.init_gt_noise else None)
+                     init_gt_noise=tuple(args.init_gt_noise) if args.init_gt_noise else None,
+                     hold=not args.no_hold)
     if cfg.out is not None:
         try:
             results.parse_result_filename(cfg.out)
