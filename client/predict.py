@@ -27,7 +27,7 @@ import numpy as np
 
 from ._cli_io import add_connection_args, client_kwargs, load_camera, load_detection_table
 from ._exceptions import CRT6DError
-from .types import Camera, EstimateRequest, EstimateResponse, ObjectInfo, Options
+from .types import Camera, Detection, EstimateRequest, EstimateResponse, ObjectInfo, Options
 
 DEFAULT_SERVER = "http://127.0.0.1:8080"  # REST port of a local `crt6d serve` (service.config)
 
@@ -108,6 +108,7 @@ def format_table(resp: EstimateResponse, objects: dict[int, ObjectInfo] | None =
                  f"{m.device} {m.precision} checkpoint={m.checkpoint}")  # fmt: skip
     if m.random_weights:
         lines.append("WARNING: the server runs a random-weight stand-in checkpoint; poses are meaningless")
+    lines.extend(f"WARNING: pose {i}: {w}" for i, p in enumerate(resp.poses) for w in p.warnings)
     return "\n".join(lines)
 
 
@@ -118,6 +119,7 @@ def response_to_json(resp: EstimateResponse) -> dict:
                 "obj_id": p.obj_id, "bbox": list(p.bbox), "R": p.R.ravel().tolist(), "t": p.t.tolist(),
                 "score": p.score, "iterations_run": p.iterations_run,
                 "trace": [{"iteration": s.iteration, "R": s.R.ravel().tolist(), "t": s.t.tolist()} for s in p.trace],
+                **({"warnings": list(p.warnings)} if p.warnings else {}),
             }  # fmt: skip
             for p in resp.poses
         ],
@@ -140,6 +142,20 @@ def write_overlay(path: str | Path, image_bytes: bytes, resp: EstimateResponse, 
         raise SystemExit(f"crt6d: cannot write {path}")
 
 
+def image_detections(table: list[Detection] | dict[str, list[Detection]], stem: str, source: str) -> list[Detection]:
+    """The detections of the image whose file name (without extension) is ``stem``: a list is every image's;
+    a mapping is looked up by ``stem``, then by its number (BOP files key image ids without leading zeros:
+    ``000007.png`` -> ``"7"``). An image the mapping does not name is an error, not an empty request."""
+    if isinstance(table, list):
+        return table
+    keys = [stem] + ([str(int(stem))] if stem.isdigit() else [])
+    for key in keys:
+        if key in table:
+            return table[key]
+    known = ", ".join(sorted(table, key=lambda k: (len(k), k))[:5]) + (", ..." if len(table) > 5 else "")
+    raise SystemExit(f"crt6d predict: {source} has no detections for image {stem!r} (it names: {known or 'none'})")
+
+
 def main(argv: Sequence[str] | None = None, stdout: TextIO | None = None) -> int:
     stdout = stdout or sys.stdout
     args = build_parser().parse_args(argv)
@@ -151,7 +167,7 @@ def main(argv: Sequence[str] | None = None, stdout: TextIO | None = None) -> int
             raise SystemExit("crt6d predict: --image needs --camera and --detections")
         image_bytes = Path(args.image).read_bytes()
         table = load_detection_table(args.detections)
-        dets = table if isinstance(table, list) else table.get(Path(args.image).stem, [])
+        dets = image_detections(table, Path(args.image).stem, args.detections)
         request = EstimateRequest(
             image=image_bytes, camera=load_camera(args.camera, Path(args.image).stem), detections=tuple(dets),
             options=options,

@@ -57,6 +57,45 @@ def test_bop_scene_detections(tmp_path):
     assert [(d.obj_id, d.bbox) for d in dets] == [(1, (10.0, 20.0, 30.0, 40.0))]
 
 
+def test_predict_finds_a_bop_image_by_its_number(tmp_path, monkeypatch):
+    """``crt6d predict --image .../rgb/000000.png --detections .../scene_gt_info.json`` sends that image's
+    boxes (BOP keys it "0"; the lookup by file name alone once sent none); an image the file does not name
+    stops before any call."""
+    import crt6d.client
+    from crt6d.client import predict
+
+    (tmp_path / "scene_gt.json").write_text(json.dumps({"0": [{"obj_id": 3}], "12": [{"obj_id": 7}]}))
+    (tmp_path / "scene_gt_info.json").write_text(json.dumps({
+        "0": [{"bbox_visib": [10, 20, 30, 40], "visib_fract": 0.9}],
+        "12": [{"bbox_visib": [5, 6, 7, 8], "visib_fract": 0.5}]}))  # fmt: skip
+    (tmp_path / "cam.json").write_text(json.dumps({"fx": 500, "fy": 500, "cx": 80, "cy": 60}))
+    ok, buf = cv2.imencode(".png", np.zeros((120, 160, 3), np.uint8))
+    for stem in ("000000", "000012", "000005"):
+        (tmp_path / f"{stem}.png").write_bytes(buf.tobytes())
+    sent = []
+
+    class Client:
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def estimate(self, request):
+            sent.append(request)
+            raise crt6d.client.CRT6DError("stop here")
+
+    monkeypatch.setattr(crt6d.client, "connect", lambda *a, **kw: Client())
+    args = ["--camera", str(tmp_path / "cam.json"), "--detections", str(tmp_path / "scene_gt_info.json")]
+    assert predict.main(["--image", str(tmp_path / "000000.png"), *args]) == 1
+    assert predict.main(["--image", str(tmp_path / "000012.png"), *args]) == 1
+    assert [[(d.obj_id, d.bbox) for d in r.detections] for r in sent] == [[(3, (10.0, 20.0, 30.0, 40.0))],
+                                                                          [(7, (5.0, 6.0, 7.0, 8.0))]]
+    with pytest.raises(SystemExit, match="no detections for image '000005'"):
+        predict.main(["--image", str(tmp_path / "000005.png"), *args])
+    assert len(sent) == 2
+
+
 def test_frames_from_directory_and_video(tmp_path):
     d = tmp_path / "frames"
     d.mkdir()

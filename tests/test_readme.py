@@ -30,3 +30,9 @@ def test_declared_packages_match_folders():
                 continue
             found.add(".".join([name, *rel.parts]) if rel.parts else name)
     assert found == declared, (found ^ declared)
+
+
+def test_readme_stays_under_20000_bytes():
+    """The README is for users; detail goes to docs/ (architecture, training record, own objects)."""
+    size = len((REPO / "README.md").read_bytes())
+    assert size < 20_000, f"README.md is {size} bytes: move detail into docs/"
