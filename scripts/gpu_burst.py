@@ -345,6 +345,9 @@ def comparison(results: dict) -> list[str]:
             rows.append(f"| {key} | failed ({res.get('rc')}) | | | | |")
             continue
         last = its[max(its, key=int)]["overall"]
+        if "add_s_0.1d" not in last:  # a set without valid targets scores nothing
+            rows.append(f"| {key} | 0 | no valid targets | | | |")
+            continue
         per_it = " / ".join(f"{its[k]['overall']['add_s_0.1d']:.1f}" for k in sorted(its, key=int))
         rows.append(f"| {key} | {last['n']} | {per_it} | {last['auc_add_s_10cm']:.1f} | {last['ar_mssd']:.1f} | "
                     f"{last['ar_mspd']:.1f} |")

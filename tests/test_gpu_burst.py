@@ -124,3 +124,20 @@ def test_lite0_recipe_dry_run_from_the_packed_imagenet_weights(tmp_path, packed)
     parts = sorted(out.glob("model.safetensors.part*"), key=lambda p: int(p.name.rsplit("part", 1)[1]))
     joined.write_bytes(b"".join(p.read_bytes() for p in parts))
     assert load_checkpoint(joined).config.backbone == "efficientnet_lite0"
+
+
+def test_comparison_rows_for_a_set_without_valid_targets():
+    """A validation render with no valid target gives an empty overall summary: the comparison table
+    says so instead of failing after the checkpoint was written."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("gpu_burst", REPO / "scripts" / "gpu_burst.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    ok = {"iterations": {str(i): {"overall": {"add_s_0.1d": 10.0 * i, "n": 4, "auc_add_s_10cm": 1.0, "ar_mssd": 2.0,
+                                              "ar_mspd": 3.0}} for i in range(4)}}
+    rows = mod.comparison({"new / val": {"iterations": {"0": {"overall": {}}, "3": {"overall": {}}}},
+                           "bundle / val": ok, "broken": {"rc": 1}})
+    assert rows[2] == "| new / val | 0 | no valid targets | | | |"
+    assert rows[3] == "| bundle / val | 4 | 0.0 / 10.0 / 20.0 / 30.0 | 1.0 | 2.0 | 3.0 |"
+    assert rows[4] == "| broken | failed (1) | | | | |"
