@@ -8,12 +8,13 @@
 #   docker build -t crt6d:gpu .
 #   docker run --gpus all -p 8080:8080 -p 50051:50051 crt6d:gpu
 # Older driver (CUDA 12): add --build-arg BASE_IMAGE=nvidia/cuda:12.6.3-runtime-ubuntu24.04
-#   --build-arg TORCH_INDEX_URL=https://download.pytorch.org/whl/cu126
+#   --build-arg TORCH_INDEX_URL=<PyTorch's wheel index>/whl/cu126
 #
 # CPU variant (python:3.11-slim and PyTorch's CPU-only wheels, ~10x smaller than the CUDA wheels):
 #   docker build -t crt6d:cpu \
 #     --build-arg BASE_IMAGE=python:3.11-slim \
-#     --build-arg TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu .
+#     --build-arg TORCH_INDEX_URL=<PyTorch's wheel index>/whl/cpu .
+# (<PyTorch's wheel index>: the index URL of PyTorch's own install instructions)
 #
 # Extra flags go after the image name: docker run ... crt6d:gpu crt6d serve --max-batch-size 32
 # A trained checkpoint other than the bundled one: mount it and pass --checkpoint /models/x.safetensors.
@@ -65,7 +66,7 @@ RUN set -eux; \
 
 # ----------------------------------------------------------------------------------------- build
 FROM base AS build
-# empty = torch from PyPI (CUDA wheels); https://download.pytorch.org/whl/cpu for the CPU variant
+# empty = torch from PyPI (CUDA wheels); PyTorch's CPU wheel index (.../whl/cpu) for the CPU variant
 ARG TORCH_INDEX_URL=
 ARG REQUIRE_BUNDLED_MODEL=0
 # offline mode: a folder of the build context holding every wheel (empty = online, from the index);

@@ -2,6 +2,8 @@
 #
 #   GPU host (NVIDIA container toolkit):  docker compose -f deploy/docker-compose.yml --profile gpu up --build
 #   CPU only:                             docker compose -f deploy/docker-compose.yml --profile cpu up --build
+#     (with TORCH_INDEX_URL set to PyTorch's CPU wheel index, .../whl/cpu, the image gets the ~10x smaller
+#     CPU-only torch; unset, PyPI's torch with its CUDA libraries, which runs on CPU too)
 #
 # REST http://localhost:8080 (OpenAPI at /docs), gRPC localhost:50051, Prometheus http://localhost:9090,
 # Grafana http://localhost:3000 (admin / admin; dashboard "CRT-6D Serve" is provisioned).
@@ -74,7 +76,7 @@ services:
       dockerfile: Dockerfile
       args:
         BASE_IMAGE: python:3.11-slim
-        TORCH_INDEX_URL: https://download.pytorch.org/whl/cpu
+        TORCH_INDEX_URL: ${TORCH_INDEX_URL:-}
     networks:
       default:
         aliases: [service]

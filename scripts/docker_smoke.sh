@@ -2,22 +2,29 @@
 # Build the Docker image for real, offline, with podman, run it and check it from outside.
 #
 #   scripts/docker_smoke.sh [--cache DIR] [--ref REF] [--compose] [--keep] [--no-install]
+#                           [--mirror URL] [--suite NAME]
 #
 #   --cache DIR    base rootfs tarball, wheelhouse and client venv (default $CRT6D_DOCKER_CACHE,
 #                  else ~/.cache/crt6d-docker); kept between runs, so a second run downloads nothing
 #   --ref REF      build context from `git archive REF` instead of the working tree
-#   --compose      also run the image through `podman play kube` with deploy/k8s (adapted; see
-#                  deploy/README.md for what podman 4.3 needs and why podman-compose is not used)
+#   --compose      also run the image through `podman play kube` with deploy/k8s, then
+#                  deploy/docker-compose.yml's service-cpu + prometheus (scripts/compose_podman.py; a
+#                  Prometheus image from Debian's package, debootstrapped too) and check that Prometheus
+#                  scrapes the service (up == 1); see deploy/README.md for what podman 4.3 needs
 #   --keep         keep the image (crt6d:smoke) afterwards; the container is always removed
 #   --no-install   do not apt-get install podman, runc, debootstrap when missing (fail instead)
+#   --mirror URL   Debian mirror for debootstrap (default $CRT6D_DEBIAN_MIRROR, else the one this machine's
+#                  apt uses: scripts/apt_source.py reads /etc/apt/sources.list{,.d/*.list,.d/*.sources})
+#   --suite NAME   Debian suite of the base images (default $CRT6D_DEBIAN_SUITE, else the host's release)
 #
 # Steps: apt-get install podman runc debootstrap (when missing) -> Debian base image (debootstrap
-# --variant=minbase + podman import, cached as localhost/debian-base:bookworm) -> wheelhouse (pip download
+# --variant=minbase + podman import, cached as localhost/debian-base:SUITE) -> wheelhouse (pip download
 # on the host for the base image's Python, cached) -> podman build --network none --build-arg
 # WHEELHOUSE=wheels/ -> podman run (host network, the image's own non-root user) -> checks: /readyz,
 # grpc.health.v1, crt6d predict --sample over REST and gRPC, /metrics, the image's HEALTHCHECK, SIGTERM
 # drain (podman stop: exit code 0 within the grace period). Prints image size, build time, time to ready.
-# Needs root (rootful podman; debootstrap) and free host ports 8080 and 50051. Exit non-zero on any failure.
+# Needs root (rootful podman; debootstrap) and free host ports 8080 and 50051 (and 9090 with --compose).
+# Exit non-zero on any failure.
 #
 # podman here: crun fails ("cgroups in hybrid mode not supported") -> --runtime runc; the default ulimits
 # fail ("setrlimit: Operation not permitted") -> a containers.conf with default_ulimits = [] (CONTAINERS_CONF).
@@ -26,6 +33,8 @@ cd "$(dirname "$0")/.."
 REPO=$(pwd)
 
 CACHE=${CRT6D_DOCKER_CACHE:-$HOME/.cache/crt6d-docker}
+MIRROR=${CRT6D_DEBIAN_MIRROR:-}
+SUITE=${CRT6D_DEBIAN_SUITE:-}
 REF=""
 COMPOSE=0
 KEEP=0
@@ -39,15 +48,16 @@ while [ $# -gt 0 ]; do
         --compose) COMPOSE=1 ;;
         --keep) KEEP=1 ;;
         --no-install) INSTALL=0 ;;
-        -h|--help) sed -n '2,24p' "$0"; exit 0 ;;
+        --mirror) MIRROR=$2; shift ;;
+        --mirror=*) MIRROR=${1#*=} ;;
+        --suite) SUITE=$2; shift ;;
+        --suite=*) SUITE=${1#*=} ;;
+        -h|--help) sed -n '2,30p' "$0"; exit 0 ;;
         *) echo "unknown argument: $1" >&2; exit 2 ;;
     esac
     shift
 done
 
-SUITE=${CRT6D_DEBIAN_SUITE:-bookworm}
-MIRROR=${CRT6D_DEBIAN_MIRROR:-http://deb.debian.org/debian}
-BASE_IMAGE=localhost/debian-base:$SUITE
 IMAGE=localhost/crt6d:smoke
 NAME=crt6d-smoke-$$
 HTTP=http://127.0.0.1:8080
@@ -62,12 +72,28 @@ secs() { python3 -c "import sys; print(f'{float(sys.argv[2]) - float(sys.argv[1]
 [ "$(id -u)" -eq 0 ] || die "run as root (rootful podman, debootstrap)"
 command -v python3 >/dev/null || die "python3 is needed on the host"
 
+# Debian mirror and suite for debootstrap: the flags, else the environment, else this machine's apt sources
+if [ -z "$MIRROR" ] || [ -z "$SUITE" ]; then
+    if apt_src=$(python3 "$REPO/scripts/apt_source.py" ${SUITE:+--suite "$SUITE"}); then
+        read -r apt_mirror apt_suite <<<"$apt_src"
+        MIRROR=${MIRROR:-$apt_mirror}
+        SUITE=${SUITE:-$apt_suite}
+    fi
+fi
+[ -n "$SUITE" ] || die "no Debian suite found in the apt sources: give --suite NAME (and --mirror URL)"
+BASE_IMAGE=localhost/debian-base:$SUITE
+PROM_IMAGE=localhost/crt6d-prometheus:$SUITE
+
 WORK=$(mktemp -d "${TMPDIR:-/tmp}/crt6d-docker-smoke.XXXXXX")
 CONTAINERS=()
+VOLUMES=()
 cleanup() {
     local rc=$?
     for c in "${CONTAINERS[@]}"; do
         podman rm -f -t 0 "$c" >/dev/null 2>&1 || true
+    done
+    for v in "${VOLUMES[@]}"; do
+        podman volume rm -f "$v" >/dev/null 2>&1 || true
     done
     if [ "$COMPOSE" = 1 ] && [ -n "${KUBE_YAML:-}" ]; then
         podman play kube --down "$KUBE_YAML" >/dev/null 2>&1 || true
@@ -110,23 +136,42 @@ export CONTAINERS_CONF=$WORK/containers.conf
 PODMAN=(podman --runtime runc)
 
 # -------------------------------------------------------------------------------------- base image
-mkdir -p "$CACHE"
-BASE_TAR=$CACHE/debian-$SUITE-minbase.tar
-if ! podman image exists "$BASE_IMAGE"; then
-    if [ ! -s "$BASE_TAR" ]; then
-        say "base image: debootstrap $SUITE ($MIRROR)"
+# debootstrap_image IMAGE TAR PACKAGES [podman import --change ...]: a minbase rootfs of $SUITE with
+# PACKAGES, cached as TAR, imported as IMAGE (only when IMAGE is missing)
+debootstrap_image() {
+    local image=$1 tar=$2 include=$3 root t0
+    shift 3
+    podman image exists "$image" && return 0
+    if [ ! -s "$tar" ]; then
+        [ -n "$MIRROR" ] || die "no Debian mirror found in the apt sources: give --mirror URL"
+        say "$image: debootstrap $SUITE ($MIRROR) --include=$include"
         t0=$(now)
-        ROOT=$WORK/rootfs
-        nice -n 10 debootstrap --variant=minbase --include=python3,python3-venv,ca-certificates,libglib2.0-0 \
-            "$SUITE" "$ROOT" "$MIRROR" >"$WORK/debootstrap.log" 2>&1 \
-            || { tail -20 "$WORK/debootstrap.log"; die "debootstrap"; }
-        rm -rf "$ROOT"/var/cache/apt/archives/*.deb "$ROOT"/var/lib/apt/lists/*
-        tar -C "$ROOT" -cf "$BASE_TAR.tmp" . && mv "$BASE_TAR.tmp" "$BASE_TAR"
-        rm -rf "$ROOT"
-        echo "debootstrap: $(secs "$t0" "$(now)") s"
+        root=$WORK/rootfs
+        nice -n 10 debootstrap --variant=minbase --include="$include" "$SUITE" "$root" "$MIRROR" \
+            >"$WORK/debootstrap.log" 2>&1 || { tail -20 "$WORK/debootstrap.log"; die "debootstrap"; }
+        rm -rf "$root"/var/cache/apt/archives/*.deb "$root"/var/lib/apt/lists/*
+        if [ "$image" = "$PROM_IMAGE" ]; then  # the TSDB folder, the prometheus user's (as upstream's /prometheus)
+            chroot "$root" install -d -o prometheus -g prometheus /prometheus
+        fi
+        tar -C "$root" -cf "$tar.tmp" . && mv "$tar.tmp" "$tar"
+        rm -rf "$root"
+        echo "debootstrap: $(secs "$t0" "$(now)") s, $(du -h "$tar" | cut -f1) tar"
     fi
-    say "base image: podman import $BASE_IMAGE"
-    podman import --quiet "$BASE_TAR" "$BASE_IMAGE" >/dev/null
+    say "$image: podman import"
+    podman import --quiet "$@" "$tar" "$image" >/dev/null
+}
+mkdir -p "$CACHE"
+debootstrap_image "$BASE_IMAGE" "$CACHE/debian-$SUITE-minbase.tar" python3,python3-venv,ca-certificates,libglib2.0-0
+if [ "$COMPOSE" = 1 ]; then
+    # the compose file's Prometheus, from Debian's package (no image registry here): run like the
+    # upstream image (entrypoint the binary, user prometheus, TSDB in /prometheus, the working directory)
+    debootstrap_image "$PROM_IMAGE" "$CACHE/debian-$SUITE-prometheus.tar" prometheus,ca-certificates \
+        --change 'ENTRYPOINT ["/usr/bin/prometheus"]' \
+        --change 'CMD ["--config.file=/etc/prometheus/prometheus.yml", "--storage.tsdb.path=/prometheus"]' \
+        --change 'USER prometheus' --change 'WORKDIR /prometheus' --change 'EXPOSE 9090'
+    PROM_VERSION=$("${PODMAN[@]}" run --rm --network none "$PROM_IMAGE" --version 2>&1) \
+        || die "prometheus in $PROM_IMAGE: $PROM_VERSION"
+    echo "$PROM_IMAGE: ${PROM_VERSION%%$'\n'*}"
 fi
 read -r PYTAG GLIBC < <("${PODMAN[@]}" run --rm --network none "$BASE_IMAGE" python3 -c \
     'import platform, sys; print("%d.%d" % sys.version_info[:2], platform.libc_ver()[1])') \
@@ -208,9 +253,10 @@ HC=$(podman image inspect --format '{{json .Config.Healthcheck}}' "$IMAGE")
 grep -q '/readyz' <<<"$HC" || die "image has no HEALTHCHECK on /readyz: $HC"
 
 # -------------------------------------------------------------------------------------------- run
-python3 - <<'PY' || die "host ports 8080/50051 are busy (another server running?)"
+PORTS=(8080 50051); [ "$COMPOSE" = 1 ] && PORTS+=(9090)
+python3 - "${PORTS[@]}" <<'PY' || die "host ports ${PORTS[*]} are busy (another server running?)"
 import socket, sys
-for port in (8080, 50051):
+for port in map(int, sys.argv[1:]):
     s = socket.socket()
     try:
         s.bind(("127.0.0.1", port))
@@ -220,13 +266,14 @@ for port in (8080, 50051):
         s.close()
 PY
 
-wait_ready() {  # /readyz answers 200 within 300 s
-    python3 - "$HTTP" <<'PY'
-import sys, time, urllib.request
+wait_ready() {  # [URL [CA]]: URL/readyz answers 200 within 300 s (default $HTTP; https:// verified with CA)
+    python3 - "${1:-$HTTP}" "${2:-}" <<'PY'
+import ssl, sys, time, urllib.request
+ctx = ssl.create_default_context(cafile=sys.argv[2]) if sys.argv[2] else None
 deadline = time.time() + 300
 while time.time() < deadline:
     try:
-        if urllib.request.urlopen(sys.argv[1] + "/readyz", timeout=2).status == 200:
+        if urllib.request.urlopen(sys.argv[1] + "/readyz", timeout=2, context=ctx).status == 200:
             sys.exit(0)
     except OSError:
         pass
@@ -382,8 +429,112 @@ PY
     podman play kube --down "$KUBE_YAML" >/dev/null 2>&1 || die "play kube --down"
     KUBE_YAML=""
     echo "play kube: down"
+
+    say "compose: deploy/docker-compose.yml service-cpu + prometheus (scripts/compose_podman.py, host network)"
+    # the project: the deploy folder (working tree or REF) with the secrets the compose file expects next
+    # to it (a token, a certificate from a throwaway CA); the images: the one built above and $PROM_IMAGE
+    PROJ=$WORK/compose
+    CA_DIR=$WORK/compose-ca
+    mkdir -p "$PROJ" "$CA_DIR"
+    if [ -n "$REF" ]; then
+        git -C "$REPO" archive "$REF:deploy" | tar -C "$PROJ" -xf -
+    else
+        tar -C "$REPO/deploy" --exclude=./secrets -cf - . | tar -C "$PROJ" -xf -
+    fi
+    mkdir -p "$PROJ/secrets"
+    {
+        openssl req -x509 -newkey ec -pkeyopt ec_paramgen_curve:prime256v1 -nodes -days 2 -subj "/CN=crt6d smoke CA" \
+            -keyout "$CA_DIR/ca.key" -out "$CA_DIR/ca.pem"
+        openssl req -newkey ec -pkeyopt ec_paramgen_curve:prime256v1 -nodes -subj "/CN=service" \
+            -keyout "$PROJ/secrets/server.key" -out "$CA_DIR/server.csr"
+        printf 'subjectAltName=DNS:service,DNS:localhost,IP:127.0.0.1\nbasicConstraints=CA:FALSE\n' >"$CA_DIR/ext"
+        openssl x509 -req -in "$CA_DIR/server.csr" -CA "$CA_DIR/ca.pem" -CAkey "$CA_DIR/ca.key" -CAcreateserial \
+            -days 2 -extfile "$CA_DIR/ext" -out "$PROJ/secrets/server.pem"
+    } >"$WORK/openssl.log" 2>&1 || { cat "$WORK/openssl.log"; die "compose: openssl (TLS certificate)"; }
+    echo "$TOKEN" >"$PROJ/secrets/tokens.txt"
+    chmod 755 "$PROJ/secrets"; chmod 644 "$PROJ/secrets"/*  # read through bind mounts by the image's user
+    "$CLIENT_PY" "$REPO/scripts/compose_podman.py" "$PROJ/docker-compose.yml" service-cpu prometheus \
+        --project "crt6d-smoke-$$" --out "$WORK/compose-args" --image "service-cpu=$IMAGE" \
+        --image "prometheus=$PROM_IMAGE" >"$WORK/compose-names" || die "compose_podman.py"
+    mapfile -t vols <"$WORK/compose-args/volumes"
+    VOLUMES+=("${vols[@]}")
+    declare -A CNAME=()
+    t0=$(now)
+    while read -r svc cname; do
+        mapfile -d '' run_args <"$WORK/compose-args/$svc.args"
+        CONTAINERS+=("$cname")
+        CNAME[$svc]=$cname
+        "${PODMAN[@]}" run "${run_args[@]}" </dev/null >/dev/null 2> >(quiet_systemd) || die "compose: podman run $svc"
+        echo "compose: $svc -> container $cname"
+    done <"$WORK/compose-names"
+    wait_ready "https://127.0.0.1:8080" "$CA_DIR/ca.pem" \
+        || { podman logs "${CNAME[service-cpu]}" 2>&1 | tail -30; die "compose: service-cpu not ready over TLS"; }
+    echo "compose: service-cpu ready over TLS after $(secs "$t0" "$(now)") s"
+    "${CRT6D[@]}" predict --server https://127.0.0.1:8080 --ca "$CA_DIR/ca.pem" --token "$TOKEN" --sample >/dev/null \
+        || die "compose: predict (REST, TLS, token)"
+    "${CRT6D[@]}" predict --server grpcs://localhost:50051 --ca "$CA_DIR/ca.pem" --token "$TOKEN" --sample >/dev/null \
+        || die "compose: predict (gRPC, TLS, token)"
+    echo "compose: predict over https:// and grpcs:// with the token ok"
+    "$CLIENT_PY" - http://127.0.0.1:9090 <<'PY' || { podman logs "${CNAME[prometheus]}" 2>&1 | tail -20; die "compose: Prometheus"; }
+import json, sys, time, urllib.parse, urllib.request
+
+base = sys.argv[1]
+
+
+def api(path, **params):
+    with urllib.request.urlopen(base + path + ("?" + urllib.parse.urlencode(params) if params else ""), timeout=5) as r:
+        d = json.load(r)
+    assert d["status"] == "success", d
+    return d["data"]
+
+
+def value(expr):
+    res = api("/api/v1/query", query=expr)["result"]
+    return float(res[0]["value"][1]) if len(res) == 1 else None
+
+
+def wait(what, probe, timeout):
+    deadline, last = time.time() + timeout, None
+    while time.time() < deadline:
+        try:
+            last = probe()
+            if last:
+                return last
+        except (OSError, ValueError, KeyError) as e:  # not up yet
+            last = e
+        time.sleep(1)
+    sys.exit(f"{what}: not within {timeout} s (last: {last!r})")
+
+
+wait('up{job="crt6d"} == 1', lambda: value('up{job="crt6d"}') == 1, 120)
+target = next(t for t in api("/api/v1/targets")["activeTargets"] if t["labels"]["job"] == "crt6d")
+print(f'prometheus: up{{job="crt6d"}} = 1 ({target["scrapeUrl"]}, health {target["health"]})')
+n = wait("both predictions in crt6d_requests_total",
+         lambda: (value('sum(crt6d_requests_total{job="crt6d"})') or 0) >= 2 and value('sum(crt6d_requests_total{job="crt6d"})'), 60)
+print(f"prometheus: sum(crt6d_requests_total) = {n:g}")
+
+
+def rules_ok():
+    rules = [r for g in api("/api/v1/rules")["groups"] for r in g["rules"]]
+    return rules if rules and all(r["health"] == "ok" and not r["lastEvaluation"].startswith("0001") for r in rules) else None
+
+
+rules = wait("every rule evaluated with health ok", rules_ok, 90)
+print(f"prometheus: {len(rules)} rules of rules.yml evaluated, health ok")
+PY
+    podman healthcheck run "${CNAME[service-cpu]}" >"$WORK/hc.out" 2>&1 \
+        || { cat "$WORK/hc.out"; die "compose: the compose file's healthcheck"; }
+    echo "compose: the compose file's healthcheck (https /readyz): exit 0"
+    podman stop -t "$STOP_TIMEOUT" "${CNAME[service-cpu]}" "${CNAME[prometheus]}" >/dev/null 2> >(quiet_systemd)
+    EXIT=$(podman inspect --format '{{.State.ExitCode}}' "${CNAME[service-cpu]}")
+    [ "$EXIT" = 0 ] || die "compose: service-cpu exit code $EXIT after SIGTERM"
+    echo "compose: down (service-cpu exit code 0)"
+    COMPOSE_UP=1
 fi
 
 say "summary"
 echo "image $IMAGE ($BASE_IMAGE, offline wheelhouse): $SIZE_H"
 echo "build time: $BUILD_S s; time to ready: $READY_S s; SIGTERM -> exit: $STOP_S s"
+if [ "${COMPOSE_UP:-0}" = 1 ]; then
+    echo "compose: Prometheus ($PROM_IMAGE) scrapes service-cpu over TLS: up{job=\"crt6d\"} = 1"
+fi
