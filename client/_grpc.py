@@ -28,10 +28,12 @@ from .types import (
     STREAM_MODES,
     EstimateRequest,
     EstimateResponse,
+    LostTrack,
     ModelInfo,
     ObjectInfo,
     ObjectList,
     PoseResult,
+    RejectedPose,
     Timing,
     TraceStep,
 )
@@ -83,6 +85,12 @@ def request_to_proto(req: EstimateRequest, deadline_ms: int | None = None) -> pb
     dl = o.deadline_ms if o.deadline_ms is not None else deadline_ms
     if dl is not None:
         msg.options.deadline_ms = int(dl)
+    if o.until is not None:
+        msg.options.until = o.until
+    for name in ("min_update_deg", "min_update_mm", "min_confidence", "track_min_confidence"):
+        if getattr(o, name) is not None:
+            setattr(msg.options, name, float(getattr(o, name)))
+    msg.options.track = o.track
     return msg
 
 
@@ -90,7 +98,7 @@ def _model_from_proto(m: pb.ModelInfo) -> ModelInfo:
     return ModelInfo(
         name=m.name, preset=m.preset, input_size=m.input_size, n_refiners=m.n_refiners,
         checkpoint=m.checkpoint, checkpoint_sha256=m.checkpoint_sha256, device=m.device,
-        precision=m.precision, random_weights=m.random_weights,
+        precision=m.precision, random_weights=m.random_weights, confidence=m.confidence,
     )  # fmt: skip
 
 
@@ -110,12 +118,20 @@ def response_from_proto(msg: pb.EstimateResponse, latency_ms: float = 0.0) -> Es
                         R=np.array(s.r),
                         t=np.array(s.t),
                         keypoints=np.array(s.keypoints).reshape(-1, 2) if len(s.keypoints) else None,
+                        confidence=s.confidence if s.HasField("confidence") else None,
                     )
                     for s in p.trace
                 ),
+                warnings=tuple(p.warnings),
+                confidence=p.confidence if p.HasField("confidence") else None,
+                stop_reason=p.stop_reason or "max_iterations",
+                detection=p.detection,
+                track_id=p.track_id,
             )
             for p in msg.poses
         )
+        rejected = tuple(RejectedPose(detection=r.detection, obj_id=r.obj_id, bbox=tuple(r.bbox),
+                                      confidence=r.confidence, reason=r.reason) for r in msg.rejected)
     except ValueError as e:
         raise ProtocolError(f"malformed estimate response: {e}") from e
     tm = msg.timing
@@ -125,6 +141,8 @@ def response_from_proto(msg: pb.EstimateResponse, latency_ms: float = 0.0) -> Es
         model=_model_from_proto(msg.model),
         request_id=msg.request_id,
         frame_id=msg.frame_id,
+        rejected=rejected,
+        lost_tracks=tuple(LostTrack(track_id=x.track_id, obj_id=x.obj_id, reason=x.reason) for x in msg.lost_tracks),
         latency_ms=latency_ms,
     )
 
@@ -331,19 +349,24 @@ class GrpcClient(_GrpcBase):
             return False
 
     def stream(
-        self, requests: Iterable[EstimateRequest], *, timeout: float | None = None, mode: str | None = None
+        self, requests: Iterable[EstimateRequest], *, timeout: float | None = None, mode: str | None = None,
+        track: bool = False,
     ) -> Iterator[StreamResult]:
         """``StreamEstimate``: send ``requests`` in order, yield results in order. ``timeout`` bounds
         the whole stream (default: none). Frames without a ``frame_id`` are numbered 1, 2, ... .
         ``mode``: "in_order" (every frame answered) or "latest" (live cameras: while the server is behind,
         only the newest frame is answered and each result lists the frames skipped before it in
-        ``dropped_frame_ids``); None = the server's ``--stream-mode``."""
+        ``dropped_frame_ids``); None = the server's ``--stream-mode``. ``track``: every frame takes part in
+        the stream's tracking (``Options.track``): give detections only where objects appear (or are
+        re-detected), every frame gets a pose per live track with its ``track_id``, and
+        ``response.lost_tracks`` lists the tracks that ended (docs/tracking.md)."""
         times = _SendTimes()
         metadata = _stream_metadata(self.metadata, mode)
 
         def messages() -> Iterator[pb.EstimateRequest]:
             for i, req in enumerate(requests, start=1):
                 msg = request_to_proto(req)
+                msg.options.track = msg.options.track or track
                 if not msg.frame_id:
                     msg.frame_id = i
                 times.sent(msg.frame_id)
@@ -435,9 +458,10 @@ class AsyncGrpcClient(_GrpcBase):
         *,
         timeout: float | None = None,
         mode: str | None = None,
+        track: bool = False,
     ) -> AsyncIterator[StreamResult]:
         """``StreamEstimate`` over grpc.aio: a writer task sends frames in order while results are
-        read in order. Frames without a ``frame_id`` are numbered 1, 2, ... . ``mode`` as in
+        read in order. Frames without a ``frame_id`` are numbered 1, 2, ... . ``mode`` and ``track`` as in
         :meth:`GrpcClient.stream`."""
         call = self._stub.StreamEstimate(timeout=timeout, metadata=_stream_metadata(self.metadata, mode))
         times = _SendTimes()
@@ -455,6 +479,7 @@ class AsyncGrpcClient(_GrpcBase):
             async for req in source:
                 i += 1
                 msg = request_to_proto(req)
+                msg.options.track = msg.options.track or track
                 if not msg.frame_id:
                     msg.frame_id = i
                 times.sent(msg.frame_id)

@@ -24,6 +24,7 @@ from .types import (
     ObjectInfo,
     ObjectList,
     PoseResult,
+    RejectedPose,
     Timing,
     TraceStep,
 )
@@ -62,6 +63,11 @@ def request_to_json(req: EstimateRequest, deadline_ms: int | None = None) -> dic
     dl = o.deadline_ms if o.deadline_ms is not None else deadline_ms
     if dl is not None:
         options["deadline_ms"] = int(dl)
+    for name in ("until", "min_update_deg", "min_update_mm", "min_confidence"):
+        if getattr(o, name) is not None:
+            options[name] = getattr(o, name)
+    if o.track:  # REST has no stream: the server refuses it with 400 naming options.track
+        options["track"] = True
     body: dict[str, Any] = {
         "image": base64.b64encode(image).decode("ascii"),
         "camera": {"K": req.camera.K.ravel().tolist()},
@@ -82,7 +88,9 @@ def _model_from_json(m: Mapping[str, Any] | None) -> ModelInfo:
 
 
 def _trace_from_json(s: Mapping[str, Any]) -> TraceStep:
-    return TraceStep(iteration=int(s["iteration"]), R=s["R"], t=s["t"], keypoints=s.get("keypoints"))
+    c = s.get("confidence")
+    return TraceStep(iteration=int(s["iteration"]), R=s["R"], t=s["t"], keypoints=s.get("keypoints"),
+                     confidence=None if c is None else float(c))
 
 
 def response_from_json(body: Mapping[str, Any], latency_ms: float = 0.0) -> EstimateResponse:
@@ -96,8 +104,17 @@ def response_from_json(body: Mapping[str, Any], latency_ms: float = 0.0) -> Esti
                 score=float(p["score"]),
                 iterations_run=int(p["iterations_run"]),
                 trace=tuple(_trace_from_json(s) for s in (p.get("trace") or ())),
+                warnings=tuple(p.get("warnings") or ()),
+                confidence=None if p.get("confidence") is None else float(p["confidence"]),
+                stop_reason=str(p.get("stop_reason") or "max_iterations"),
+                detection=int(p.get("detection") or 0),
             )
             for p in body["poses"]
+        )
+        rejected = tuple(
+            RejectedPose(detection=int(r["detection"]), obj_id=int(r["obj_id"]), bbox=tuple(r["bbox"]),
+                         confidence=float(r["confidence"]), reason=str(r["reason"]))
+            for r in body.get("rejected") or ()
         )
         tm = body.get("timing") or {}
         timing = Timing(**{k: float(v) for k, v in tm.items() if k in Timing.__dataclass_fields__})
@@ -107,6 +124,7 @@ def response_from_json(body: Mapping[str, Any], latency_ms: float = 0.0) -> Esti
             model=_model_from_json(body.get("model")),
             request_id=str(body.get("request_id") or ""),
             frame_id=int(body.get("frame_id") or 0),
+            rejected=rejected,
             latency_ms=latency_ms,
         )
     except (KeyError, TypeError, ValueError) as e:

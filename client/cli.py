@@ -17,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synth-stats": ("crt6d.model.data.stats", "appearance statistics of object crops (renders vs photos)"),
     "show": ("crt6d.model.data.show", "draw ground-truth boxes, axes and keypoints over an image"),
     "train": ("crt6d.model.train.loop", "train a CRT-6D model"),
+    "train-verifier": ("crt6d.model.train_verifier", "fit and calibrate a checkpoint's verification head (confidence)"),
     "eval": ("crt6d.model.eval.run", "evaluate a checkpoint on a BOP dataset, per refinement iteration"),
     "score": ("crt6d.model.eval.score", "BOP'19 scores (AR, AR_MSSD, AR_MSPD, AR_VSD) of any BOP results CSV"),
     "serve": ("crt6d.service.main", "run the pose service (REST + gRPC)"),

@@ -90,7 +90,7 @@ def draw_pose(
     The final pose is drawn opaque: the 3D box (needs ``obj`` for its extents), axes and, when the
     response carries them, the final iteration's keypoints. With ``trace`` every earlier iteration of
     ``pose.trace`` is drawn first, fainter and thinner. ``label`` writes ``name #id score`` above the
-    detection box; ``bbox_2d`` also draws the detection box.
+    detection box, and ``T<track id>`` for a tracked pose; ``bbox_2d`` also draws the detection box.
     """
     K = np.asarray(K, np.float64)
     color = color_for(pose.obj_id) if color is None else color
@@ -113,6 +113,8 @@ def draw_pose(
     if label:
         name = obj.name if obj is not None and obj.name else "obj"
         text = f"{name} #{pose.obj_id} {pose.score:.2f}"
+        if getattr(pose, "track_id", 0):
+            text += f" T{pose.track_id}"
         org = (int(round(x)), max(12, int(round(y)) - 4))
         cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
         cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, 0.45, color, 1, cv2.LINE_AA)

@@ -3,7 +3,7 @@
 ::
 
     crt6d stream --server localhost:50051 --frames DIR|VIDEO --camera K.json \\
-                 --detections D.json|DIR [--out DIR] [--fps N] [--mode in_order|latest]
+                 --detections D.json|DIR [--out DIR] [--fps N] [--mode in_order|latest] [--track]
 
 Frames are sent in order (files of DIR sorted by name; or every frame of a video file) and results come
 back in order; each frame's latency (send -> result) is printed, overlays are written to ``--out``,
@@ -11,6 +11,10 @@ and the run ends with frames/s and p50 / p99 latency. ``--fps`` paces sending li
 as fast as the server's stream window allows). A frame the server rejects is reported and the stream
 goes on. ``--mode latest`` (live cameras) lets the server skip stale frames while it is behind: they are
 listed as dropped and the newest frame is answered. Image files are sent as they are; video frames are encoded as ``--encoding`` (jpg by default).
+
+``--track``: the server tracks the objects (docs/tracking.md): detections are sent only for the frames the
+detections file names (a single list, meant for every frame, goes with the first frame only), every frame
+gets a pose per live track, and the per-frame line lists the track ids and the tracks that ended.
 """
 
 from __future__ import annotations
@@ -102,6 +106,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="in_order: every frame answered, in order; latest (live cameras): while the server is "
                         "behind, only the newest frame is answered and the skipped ones are reported "
                         "(default: the server's --stream-mode)")  # fmt: skip
+    p.add_argument("--track", action="store_true",
+                   help="track the objects: boxes only where the detections file gives them (a single list: "
+                        "the first frame), a pose per live track on every frame (docs/tracking.md)")
     p.add_argument("--quiet", action="store_true", help="no per-frame lines")
     add_connection_args(p)
     return p
@@ -119,7 +126,7 @@ def main(argv: Sequence[str] | None = None, stdout: TextIO | None = None) -> int
     camera_data = load_json(args.camera)
     camera_from_json(camera_data, None)
     table = load_detection_table(args.detections)
-    options = Options(iterations=args.iterations, trace=args.trace)
+    options = Options(iterations=args.iterations, trace=args.trace, track=args.track)
     out_dir = Path(args.out) if args.out else None
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -139,8 +146,12 @@ def main(argv: Sequence[str] | None = None, stdout: TextIO | None = None) -> int
             camera = camera_from_json(camera_data, fr.stem)
             frames[fr.index] = fr
             cameras[fr.index] = camera
+            if args.track and isinstance(table, list):  # one list: the objects of the first frame
+                dets = table if fr.index == 1 else []
+            else:
+                dets = detections_for(table, fr.stem, fr.index)
             yield EstimateRequest(
-                image=fr.image, camera=camera, detections=tuple(detections_for(table, fr.stem, fr.index)),
+                image=fr.image, camera=camera, detections=tuple(dets),
                 options=options, request_id=fr.stem, frame_id=fr.index,
             )  # fmt: skip
 
@@ -150,6 +161,7 @@ def main(argv: Sequence[str] | None = None, stdout: TextIO | None = None) -> int
     latencies: list[float] = []
     errors = 0
     dropped = 0
+    lost = 0  # tracks ended (--track)
     objects: dict = {}
     t_start = time.perf_counter()
     try:
@@ -160,7 +172,7 @@ def main(argv: Sequence[str] | None = None, stdout: TextIO | None = None) -> int
                 except CRT6DError as e:
                     print(f"crt6d stream: could not list objects ({e}); overlays without 3D boxes", file=sys.stderr)
             t_start = time.perf_counter()
-            for res in client.stream(requests(), timeout=None, mode=args.mode):
+            for res in client.stream(requests(), timeout=None, mode=args.mode, track=args.track):
                 fr = frames.pop(res.frame_id, None)
                 camera = cameras.pop(res.frame_id, None)
                 name = fr.stem if fr else res.request_id
@@ -177,19 +189,24 @@ def main(argv: Sequence[str] | None = None, stdout: TextIO | None = None) -> int
                     continue
                 latencies.append(res.latency_ms)
                 resp = res.response
+                lost += len(resp.lost_tracks)
                 if not args.quiet:
+                    tracking = ""
+                    if args.track:
+                        tracking = "  tracks " + (",".join(str(p.track_id) for p in resp.poses if p.track_id) or "-")
+                        tracking += "".join(f"  lost {x.track_id} ({x.reason})" for x in resp.lost_tracks)
                     print(
                         f"frame {res.frame_id:>6} {name:<20} {len(resp.poses):>2} poses  latency "
-                        f"{res.latency_ms:7.1f} ms  (server {resp.timing.total_ms:6.1f} ms)",
+                        f"{res.latency_ms:7.1f} ms  (server {resp.timing.total_ms:6.1f} ms){tracking}",
                         file=stdout,
                     )
                 if out_dir is not None and fr is not None and camera is not None:
                     _write_overlay(out_dir / f"{name}.png", fr, resp, camera, objects, args.trace)
     except CRT6DError as e:
         print(f"crt6d stream: {type(e).__name__}: {e}", file=sys.stderr)
-        _summary(stdout, latencies, errors, time.perf_counter() - t_start, dropped)
+        _summary(stdout, latencies, errors, time.perf_counter() - t_start, dropped, lost if args.track else None)
         return 1
-    _summary(stdout, latencies, errors, time.perf_counter() - t_start, dropped)
+    _summary(stdout, latencies, errors, time.perf_counter() - t_start, dropped, lost if args.track else None)
     return 0 if latencies or not errors else 1
 
 
@@ -207,10 +224,12 @@ def _write_overlay(path: Path, fr: Frame, resp, camera, objects, trace: bool) ->
     cv2.imwrite(str(path), draw_response(bgr, resp, camera, objects, trace=trace))
 
 
-def _summary(stdout: TextIO, latencies: list[float], errors: int, elapsed: float, dropped: int = 0) -> None:
+def _summary(stdout: TextIO, latencies: list[float], errors: int, elapsed: float, dropped: int = 0,
+             lost: int | None = None) -> None:
     n = len(latencies) + errors
     fps = n / elapsed if elapsed > 0 else float("nan")
     skipped = f", {dropped} dropped as stale" if dropped else ""
+    skipped += f", {lost} tracks lost" if lost is not None else ""
     print(
         f"\n{n} frames answered ({errors} errors{skipped}) in {elapsed:.2f} s: {fps:.1f} frames/s; latency "
         f"p50 {percentile(latencies, 50):.1f} ms, p99 {percentile(latencies, 99):.1f} ms, "

@@ -33,6 +33,7 @@ __all__ = [
     "Timing",
     "ModelInfo",
     "EstimateResponse",
+    "LostTrack",
     "ObjectInfo",
     "ObjectList",
     "image_from_bgr",
@@ -147,16 +148,34 @@ class Detection:
 class Options:
     """Per-request options. ``iterations``: refinement iterations (0..n_refiners, None = all);
     ``trace``: return every iteration's pose; ``trace_keypoints``: with trace, also the projected
-    keypoints; ``deadline_ms``: server-side deadline (None: the client fills in its remaining budget)."""
+    keypoints; ``deadline_ms``: server-side deadline (None: the client fills in its remaining budget);
+    ``until``: when a crop stops refining (``all``, ``converged``: its last update moved it less than
+    ``min_update_deg`` and ``min_update_mm``, ``deadline``: as many iterations as fit the deadline; None =
+    the server's default, all); ``min_confidence``: poses below it come back in ``rejected``;
+    ``track``: gRPC streams only, the frame takes part in the stream's tracking (``GrpcClient.stream(...,
+    track=True)`` sets it on every frame; docs/tracking.md); ``track_min_confidence``: a track whose
+    confidence falls below it ends (None: the server's default)."""
 
     iterations: int | None = None
     trace: bool = False
     trace_keypoints: bool = False
     deadline_ms: int | None = None
+    until: str | None = None
+    min_update_deg: float | None = None
+    min_update_mm: float | None = None
+    min_confidence: float | None = None
+    track: bool = False
+    track_min_confidence: float | None = None
 
     def __post_init__(self) -> None:
+        if self.track_min_confidence is not None and not 0 <= self.track_min_confidence <= 1:
+            raise ValueError(f"Options.track_min_confidence must be in [0, 1], got {self.track_min_confidence}")
         if self.iterations is not None and self.iterations < 0:
             raise ValueError(f"Options.iterations must be >= 0, got {self.iterations}")
+        if self.until is not None and self.until not in ("all", "converged", "deadline"):
+            raise ValueError(f"Options.until must be all, converged or deadline, got {self.until!r}")
+        if self.min_confidence is not None and not 0 <= self.min_confidence <= 1:
+            raise ValueError(f"Options.min_confidence must be in [0, 1], got {self.min_confidence}")
         if self.deadline_ms is not None and self.deadline_ms <= 0:
             raise ValueError(f"Options.deadline_ms must be > 0, got {self.deadline_ms}")
 
@@ -213,6 +232,12 @@ class EstimateRequest:
                 trace=bool(o.get("trace", False)),
                 trace_keypoints=bool(o.get("trace_keypoints", False)),
                 deadline_ms=o.get("deadline_ms"),
+                until=o.get("until"),
+                min_update_deg=o.get("min_update_deg"),
+                min_update_mm=o.get("min_update_mm"),
+                min_confidence=o.get("min_confidence"),
+                track=bool(o.get("track", False)),
+                track_min_confidence=o.get("track_min_confidence"),
             ),
             request_id=str(d.get("request_id", "") or ""),
             frame_id=int(d.get("frame_id", 0) or 0),
@@ -226,6 +251,7 @@ class TraceStep:
     R: np.ndarray
     t: np.ndarray
     keypoints: np.ndarray | None = None  # (K, 2) full-image px, with Options.trace_keypoints
+    confidence: float | None = None  # this iteration's confidence (None: the model has no verification head)
 
     def __post_init__(self) -> None:
         _set(self, "R", _frozen_array(self.R, (3, 3), "TraceStep.R"))
@@ -244,12 +270,22 @@ class PoseResult:
     score: float
     iterations_run: int
     trace: tuple[TraceStep, ...] = ()
+    #: the server's notes on this pose's input, e.g. an initial R it projected onto the nearest rotation
+    warnings: tuple[str, ...] = ()
+    #: estimated probability that the pose is within 0.1 x diameter ADD(-S) of the truth (None: the model
+    #: has no verification head); ``score`` stays the detector's
+    confidence: float | None = None
+    stop_reason: str = "max_iterations"  # max_iterations | converged | deadline
+    detection: int = 0  # index of the detection in the request
+    #: tracking frames (gRPC streams): the pose's track, > 0; 0 = not tracked
+    track_id: int = 0
 
     def __post_init__(self) -> None:
         _set(self, "R", _frozen_array(self.R, (3, 3), "PoseResult.R"))
         _set(self, "t", _frozen_array(self.t, (3,), "PoseResult.t"))
         _set(self, "bbox", tuple(float(v) for v in self.bbox))
         _set(self, "trace", tuple(self.trace))
+        _set(self, "warnings", tuple(str(w) for w in self.warnings))
 
 @dataclass(frozen=True)
 class Timing:
@@ -271,6 +307,26 @@ class ModelInfo:
     device: str = ""
     precision: str = ""
     random_weights: bool = False
+    confidence: bool = False  # poses carry a confidence
+
+@dataclass(frozen=True)
+class RejectedPose:
+    """A pose the server left out of ``poses`` (``Options.min_confidence``), with why."""
+
+    detection: int
+    obj_id: int
+    bbox: tuple[float, ...]
+    confidence: float
+    reason: str
+
+@dataclass(frozen=True)
+class LostTrack:
+    """Tracking: a track that ended with this frame (``reason``: low_confidence, left_image, implausible,
+    superseded, duplicate or evicted; docs/tracking.md); the object's next detection starts a new track."""
+
+    track_id: int
+    obj_id: int
+    reason: str
 
 @dataclass(frozen=True, eq=False)
 class EstimateResponse:
@@ -281,6 +337,8 @@ class EstimateResponse:
     frame_id: int = 0
     #: client-measured round trip of the successful attempt, ms (not sent by the server)
     latency_ms: float = 0.0
+    rejected: tuple[RejectedPose, ...] = ()  # poses below Options.min_confidence
+    lost_tracks: tuple[LostTrack, ...] = ()  # tracking frames: the tracks that ended with this frame
 
 @dataclass(frozen=True, eq=False)
 class ObjectInfo:

@@ -18,6 +18,16 @@ all go through this module, so an evaluation measures exactly the code that is s
   eval mode), so iteration k of a longer run equals a run stopped at k.
 - **Warm-up**: :meth:`InferenceCore.dummy_inputs` are the warm-up crops (half of them refine-only), run
   by :meth:`InferenceCore.warmup` or, in the service, through the batcher.
+- **Anytime refinement** (docs/architecture.md#anytime-refinement): a crop's ``until`` says when it stops
+  refining: ``all`` (every step asked for), ``converged`` (its last update rotated it by less than
+  ``min_update_deg`` and moved it by less than ``min_update_mm``) or ``deadline`` (before a step that would
+  not end by its ``refine_deadline``, from the duration of the batch's previous step, or for the first
+  step the running mean of first steps). When any crop of a start-mode group is not ``all``, the decoder
+  runs with a :class:`crt6d.model.network.StopRule`: a crop that stops leaves the batch and the later
+  steps run on the others only. A batch of ``all`` crops runs as before (the same operations, so the
+  same poses).
+- **Confidence**: with a verification head (:mod:`crt6d.model.verifier`) every pose of every trajectory
+  gets a confidence (``CropOutput.confidence``); without one it is None.
 
 Everything runs under ``torch.inference_mode``.
 """
@@ -26,7 +36,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -129,16 +139,30 @@ class CropInput:
     init_R: np.ndarray | None = None
     init_t: np.ndarray | None = None
     keypoints: bool = False
+    bbox: np.ndarray | None = None  # [4] the detection box (x, y, w, h) px, for the confidence (default: from box)
+    until: str = "all"  # all | converged | deadline (see the module docstring)
+    min_update_deg: float = 0.0
+    min_update_mm: float = 0.0
+    refine_deadline: float | None = None  # time.monotonic() by which a ``deadline`` crop's refinement must end
+    features: bool = False  # also return the pooled refiner features (training the verification head)
+
+
+UNTIL_MODES = ("all", "converged", "deadline")
 
 
 @dataclasses.dataclass
 class CropOutput:
-    """R [T,3,3] float64, t [T,3] mm, T = n_iter + 1 (index 0 = coarse or the given pose); kp2d
-    [T,K,2] full-image px when asked."""
+    """R [T,3,3] float64, t [T,3] mm, T = iterations_run + 1 (index 0 = coarse or the given pose); kp2d
+    [T,K,2] full-image px when asked; confidence [T] (with a verification head); stop_reason one of
+    ``max_iterations``, ``converged``, ``deadline``; pooled [T,d] (when ``features`` was asked)."""
 
     R: np.ndarray
     t: np.ndarray
     kp2d: np.ndarray | None = None
+    confidence: np.ndarray | None = None
+    iterations_run: int = 0
+    stop_reason: str = "max_iterations"
+    pooled: np.ndarray | None = None
 
 
 @dataclasses.dataclass
@@ -153,10 +177,11 @@ class InferenceCore:
 
     def __init__(self, model: torch.nn.Module, objects, device: torch.device | str = "cpu",
                  precision: str | torch.dtype | None = "auto", channels_last: bool = True,
-                 compile: str = "off") -> None:
+                 compile: str = "off", verifier: torch.nn.Module | None = None) -> None:
         """``compile``: "off", or a ``torch.compile`` mode ("default", "reduce-overhead" = CUDA graphs on
         a GPU, "max-autotune") for the backbone; batches are then padded to the next power of two
-        (:func:`compiled_batch_size`), so a few static shapes cover every batch size."""
+        (:func:`compiled_batch_size`), so a few static shapes cover every batch size. ``verifier``: the
+        checkpoint's verification head (None: no confidences)."""
         if compile not in COMPILE_MODES:
             raise ValueError(f"compile must be one of {COMPILE_MODES}, not {compile!r}")
         self.device = torch.device(device)
@@ -171,6 +196,18 @@ class InferenceCore:
         self._id_to_index = {int(o): i for i, o in enumerate(objects.obj_ids)}
         self.compile = compile
         self._encode = None if compile == "off" else compile_backbone(self.model.encode, compile)
+        self.verifier = None if verifier is None else verifier.to(self.device).eval()
+        self._first_step_s = 0.0  # running mean of the first refinement step's duration (deadline mode)
+        self._diameters = torch.as_tensor(np.asarray(objects.diameters, np.float32), device=self.device)
+        self._points = None  # the objects' model points for the verification head's edge features
+        if self.verifier is not None and "edges" in self.verifier.config.groups:
+            n = self.verifier.config.n_edge_points
+            self._points = torch.as_tensor(np.asarray(objects.model_points, np.float32)[:, :n], device=self.device)
+
+    @property
+    def has_confidence(self) -> bool:
+        """Whether poses get a confidence (the checkpoint has a verification head)."""
+        return self.verifier is not None
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str = "auto", precision: str = "auto",
@@ -180,7 +217,7 @@ class InferenceCore:
 
         dev = resolve_device(device)
         loaded = load_checkpoint(path, device=str(dev))
-        return cls(loaded.model, loaded.objects, dev, precision, channels_last, compile), loaded
+        return cls(loaded.model, loaded.objects, dev, precision, channels_last, compile, loaded.verifier), loaded
 
     @property
     def precision(self) -> str:
@@ -206,7 +243,8 @@ class InferenceCore:
             if idx is None:
                 raise KeyError(f"unknown obj_id {obj_ids[i]}; known: {list(self.objects.obj_ids)}")
             init = init_poses[i] if init_poses is not None else None
-            out.append(CropInput(c, idx, b, K, n, None if init is None else init[0], None if init is None else init[1]))
+            out.append(CropInput(c, idx, b, K, n, None if init is None else init[0], None if init is None else init[1],
+                                 bbox=np.asarray(bboxes[i], np.float64).reshape(4)))
         return out
 
     def dummy_inputs(self, batch: int) -> list[CropInput]:
@@ -256,9 +294,62 @@ class InferenceCore:
             return sorted({1, int(max_batch)})
         return sorted({compiled_batch_size(b) for b in range(1, int(max_batch) + 1)})
 
-    def decode(self, feats, obj_idx, box, K, init_R=None, init_t=None, n_iter: int | None = None):
+    def decode(self, feats, obj_idx, box, K, init_R=None, init_t=None, n_iter: int | None = None,
+               stop=None, return_features: bool = False):
         with torch.inference_mode(), self.autocast():
-            return self.model.decode(feats, obj_idx, box, K, init_R=init_R, init_t=init_t, n_iter=n_iter)
+            return self.model.decode(feats, obj_idx, box, K, init_R=init_R, init_t=init_t, n_iter=n_iter,
+                                     stop=stop, return_features=return_features)
+
+    def _stop_rule(self, crops, idx):
+        """The :class:`StopRule` of one start-mode group (``crops[i]`` for i in ``idx``), or None when all
+        of them run every step asked for (``until`` = all)."""
+        from crt6d.model.network import StopRule
+
+        group = [crops[i] for i in idx]
+        modes = [getattr(c, "until", "all") or "all" for c in group]
+        if all(m == "all" for m in modes):
+            return None
+        dev = self.device
+        max_iter = torch.tensor([int(c.n_iter) for c in group], dtype=torch.long, device=dev)
+        conv = [m == "converged" for m in modes]
+        nan = float("nan")
+        min_deg = torch.tensor([float(c.min_update_deg) if m else nan for c, m in zip(group, conv)], device=dev)
+        min_mm = torch.tensor([float(c.min_update_mm) if m else nan for c, m in zip(group, conv)], device=dev)
+        deadlines = np.array([c.refine_deadline if (m == "deadline" and c.refine_deadline is not None) else np.inf
+                              for c, m in zip(group, modes)], np.float64)
+        before = None
+        if np.isfinite(deadlines).any():
+            last = {"t": None}
+
+            def before(i, rows):
+                self.sync()
+                now = time.monotonic()
+                if i == 0:
+                    est = self._first_step_s
+                else:
+                    est = now - last["t"]
+                    if i == 1:
+                        self._first_step_s = est if self._first_step_s == 0 else 0.8 * self._first_step_s + 0.2 * est
+                last["t"] = now
+                return torch.from_numpy(now + est > deadlines[rows.cpu().numpy()])
+
+        return StopRule(max_iter=max_iter, min_deg=min_deg if any(conv) else None,
+                        min_mm=min_mm if any(conv) else None, before_step=before)
+
+    def confidences(self, out, obj_idx: torch.Tensor, box: torch.Tensor, det_box: torch.Tensor,
+                    images: torch.Tensor | None = None, K: torch.Tensor | None = None) -> torch.Tensor | None:
+        """The verification head's confidence [B,T] for every pose of ``out`` (a PoseOutput), or None
+        without a head. ``det_box`` [B,4] the detection boxes (x, y, w, h); ``images`` [B,3,s,s] the crops
+        and ``K`` [B,3,3] (for a head that reads the image, the ``edges`` features)."""
+        if self.verifier is None:
+            return None
+        from crt6d.model.verifier import features
+
+        with torch.inference_mode(), autocast(self.device, None):
+            x = features(self.verifier.config, out.R, out.t, out.kp2d, obj_idx, det_box,
+                         self._diameters[obj_idx], out.pooled, images=images, box=box, K=K,
+                         points=None if self._points is None else self._points[obj_idx])
+            return self.verifier(x)
 
     def _tensor(self, arrays, dtype=torch.float32) -> torch.Tensor:
         return torch.from_numpy(np.stack([np.asarray(a) for a in arrays]).astype(np.float32)).to(self.device, dtype)
@@ -275,10 +366,13 @@ class InferenceCore:
         return self.run_packed(crops, images, obj_idx, box, K, t0)
 
     def run_packed(self, crops: Sequence[CropInput], images: torch.Tensor, obj_idx: torch.Tensor, box: torch.Tensor,
-                   K: torch.Tensor, t0: float | None = None) -> tuple[list[CropOutput], BatchTiming]:
+                   K: torch.Tensor, t0: float | None = None,
+                   on_done: Callable[[int, CropOutput], None] | None = None) -> tuple[list[CropOutput], BatchTiming]:
         """:meth:`run` after its packing step: ``images`` [B,3,s,s] on the device (as :meth:`pack` makes
         them), ``obj_idx`` [B] long, ``box`` [B,3], ``K`` [B,3,3]; ``crops`` give the per-crop iteration
-        counts, initial poses and keypoint flags. ``t0``: start of the batch's timing (default now)."""
+        counts, initial poses and keypoint flags. ``t0``: start of the batch's timing (default now).
+        ``on_done(i, output)``: called (on this thread) for crop ``i`` as soon as it stops refining while
+        other crops of the batch go on (anytime refinement); every crop is in the returned list as well."""
         t0 = time.monotonic() if t0 is None else t0
         dev = self.device
         B = len(crops)
@@ -288,6 +382,8 @@ class InferenceCore:
             t1 = time.monotonic()
             refine = np.array([c.init_R is not None for c in crops])
             outs: list[CropOutput | None] = [None] * B
+            want_pooled = any(getattr(c, "features", False) for c in crops) or (
+                self.verifier is not None and "pooled" in self.verifier.config.groups)
             for mode in (False, True):
                 idx = np.flatnonzero(refine == mode)
                 if len(idx) == 0:
@@ -299,17 +395,53 @@ class InferenceCore:
                     init_R = self._tensor([crops[i].init_R for i in idx])
                     init_t = self._tensor([crops[i].init_t for i in idx])
                 n_iter = max(int(crops[i].n_iter) for i in idx)
-                out = self.decode(take(feats), take(obj_idx), take(box), take(K), init_R, init_t, n_iter)
-                R = out.R.float().cpu().numpy().astype(np.float64)
-                t = out.t.float().cpu().numpy().astype(np.float64)
-                want_kp = any(crops[i].keypoints for i in idx) and out.kp2d is not None
-                kp = out.kp2d.float().cpu().numpy() if want_kp else None
-                for row, i in enumerate(idx):
-                    T = int(crops[i].n_iter) + 1
-                    outs[i] = CropOutput(R[row, :T], t[row, :T],
-                                         kp[row, :T] if (kp is not None and crops[i].keypoints) else None)
+                g_obj, g_box, g_K = take(obj_idx), take(box), take(K)
+                g = None  # what the verification head reads besides the poses: (det boxes, crops, K)
+                if self.verifier is not None:
+                    g = (self._tensor([_det_box(crops[i]) for i in idx]), take(images), g_K)
+                stop = self._stop_rule(crops, idx)
+                if stop is not None and on_done is not None:
+                    def early(rows, part, idx=idx, g_obj=g_obj, g_box=g_box, g=g):
+                        r = rows.cpu().numpy()
+                        sub = None if g is None else tuple(x[rows] for x in g)
+                        for i, o in zip(idx[r], self._outputs(crops, idx[r], part, g_obj[rows], g_box[rows], sub)):
+                            on_done(int(i), o)
+
+                    stop.on_stop = early
+                out = self.decode(take(feats), g_obj, g_box, g_K, init_R, init_t, n_iter,
+                                  stop=stop, return_features=want_pooled)
+                for i, o in zip(idx, self._outputs(crops, idx, out, g_obj, g_box, g)):
+                    outs[i] = o
             t2 = time.monotonic()
         return outs, BatchTiming(backbone_s=t1 - t0, refiners_s=t2 - t1, total_s=time.monotonic() - t0)
+
+    def _outputs(self, crops, idx, out, obj_idx, box, g) -> list[CropOutput]:
+        """CropOutputs of ``crops[i]`` for i in ``idx`` from their rows of the decoder's ``out``; ``g``: the
+        verification head's other inputs (detection boxes, crops, K) or None."""
+        from crt6d.model.network import STOP_REASONS
+
+        conf = None
+        if self.verifier is not None:
+            det, images, K = g
+            conf = self.confidences(out, obj_idx, box, det, images, K).float().cpu().numpy().astype(np.float64)
+        R = out.R.float().cpu().numpy().astype(np.float64)
+        t = out.t.float().cpu().numpy().astype(np.float64)
+        want_kp = any(crops[i].keypoints for i in idx) and out.kp2d is not None
+        kp = out.kp2d.float().cpu().numpy() if want_kp else None
+        want_pooled = out.pooled is not None and any(getattr(crops[i], "features", False) for i in idx)
+        pooled = out.pooled.float().cpu().numpy() if want_pooled else None
+        n_run = None if out.n_run is None else out.n_run.cpu().numpy()
+        codes = None if out.stop_code is None else out.stop_code.cpu().numpy()
+        res = []
+        for row, i in enumerate(idx):
+            ran = int(crops[i].n_iter) if n_run is None else int(n_run[row])
+            T = ran + 1
+            res.append(CropOutput(
+                R[row, :T], t[row, :T], kp[row, :T] if (kp is not None and crops[i].keypoints) else None,
+                confidence=None if conf is None else conf[row, :T], iterations_run=ran,
+                stop_reason=STOP_REASONS[0 if codes is None else int(codes[row])],
+                pooled=pooled[row, :T] if (pooled is not None and getattr(crops[i], "features", False)) else None))
+        return res
 
     def estimate(self, image: np.ndarray, K, obj_ids: Sequence[int], bboxes, n_iter: int | None = None,
                  init_poses=None) -> list[CropOutput]:
@@ -319,6 +451,16 @@ class InferenceCore:
 
 
 COMPILE_MODES = ("off", "default", "reduce-overhead", "max-autotune")
+
+
+def _det_box(c) -> np.ndarray:
+    """The detection box (x, y, w, h) of a crop: its ``bbox``, else the square its crop box came from."""
+    b = getattr(c, "bbox", None)
+    if b is not None:
+        return np.asarray(b, np.float64).reshape(4)
+    cx, cy, side = (float(v) for v in np.asarray(c.box).reshape(3))
+    w = side / BOX_SCALE
+    return np.array([cx - w / 2, cy - w / 2, w, w])
 
 
 def compiled_batch_size(batch: int) -> int:

@@ -19,6 +19,7 @@ runs in float32 even under autocast. With ``detach_pose`` the pose entering each
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
@@ -32,6 +33,31 @@ from crt6d.model.refiner import OSKFPT
 
 _GZ_MIN = 1e-4
 
+#: why a crop stopped refining (:class:`StopRule`), indexed by the codes in ``PoseOutput.stop_code``
+STOP_REASONS = ("max_iterations", "converged", "deadline")
+STOP_MAX_ITERATIONS, STOP_CONVERGED, STOP_DEADLINE = range(3)
+
+
+@dataclasses.dataclass
+class StopRule:
+    """Anytime refinement (inference only): when each of the B crops of a batch stops refining.
+
+    ``max_iter`` [B] long: the most steps per crop (default: every step asked for); ``min_deg`` /
+    ``min_mm`` [B]: a crop has *converged* when its last update rotated it by less than ``min_deg`` degrees
+    and moved it by less than ``min_mm`` mm (NaN: never); ``before_step(i, rows)``: called before step
+    ``i`` (0-based) with the batch rows of the crops still refining, returns a bool per row (a tensor or
+    array, or None) for the crops that must stop now (their deadline would pass during the step). A crop
+    that stops leaves the batch: the later steps run on the others only (their features, queries and poses
+    are index-selected), and its trajectory repeats its last pose up to T. ``on_stop(rows, out)``: called
+    when crops stop while others go on, with their batch rows and a :class:`PoseOutput` of just them (the
+    steps so far, ``n_run`` and ``stop_code`` set), so that their results can leave before the batch ends."""
+
+    max_iter: torch.Tensor | None = None
+    min_deg: torch.Tensor | None = None
+    min_mm: torch.Tensor | None = None
+    before_step: Callable[[int, torch.Tensor], object] | None = None
+    on_stop: Callable[[torch.Tensor, "PoseOutput"], None] | None = None
+
 
 @dataclasses.dataclass
 class PoseOutput:
@@ -40,7 +66,11 @@ class PoseOutput:
     R [B,T,3,3] egocentric model->camera; t [B,T,3] mm; gamma [B,T,3] SITE (see geometry);
     kp2d [B,T,K,2] projected keypoints in full-image pixels; R_allo [B,T,3,3].
     sampling_locations / attention_weights (when requested): one entry per refiner,
-    [B,K,H,L,P,2] in normalised crop coordinates and [B,K,H,L,P].
+    [B,K,H,L,P,2] in normalised crop coordinates and [B,K,H,L,P] (with a :class:`StopRule`, of the crops
+    still refining at that step).
+    pooled (with ``return_features``): [B,T,d] float32, at index i >= 1 the pooled feature that refinement
+    step i read (zeros at index 0 and after a crop stopped); n_run / stop_code (with a :class:`StopRule`):
+    [B] long, the steps each crop ran and why it stopped (:data:`STOP_REASONS`).
     """
 
     R: torch.Tensor
@@ -50,6 +80,9 @@ class PoseOutput:
     R_allo: torch.Tensor
     sampling_locations: list[torch.Tensor] | None = None
     attention_weights: list[torch.Tensor] | None = None
+    pooled: torch.Tensor | None = None
+    n_run: torch.Tensor | None = None
+    stop_code: torch.Tensor | None = None
 
 
 class CoarseHead(nn.Module):
@@ -102,11 +135,14 @@ class CRT6D(nn.Module):
     def decode(self, feats: list[torch.Tensor], obj_idx: torch.Tensor, box: torch.Tensor, K: torch.Tensor,
                init_R: torch.Tensor | None = None, init_t: torch.Tensor | None = None,
                n_iter: int | None = None, return_attention: bool = False,
-               restart: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None) -> PoseOutput:
+               restart: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+               stop: StopRule | None = None, return_features: bool = False) -> PoseOutput:
         """Coarse pose (or the given one) and ``n_iter`` refinements. See :meth:`forward`.
 
         ``restart = (R [B,3,3], t [B,3] mm, mask [B] bool)`` (training only): iteration 0 stays the
-        coarse pose, but where ``mask`` is set the cascade starts from (R, t) instead of it."""
+        coarse pose, but where ``mask`` is set the cascade starts from (R, t) instead of it.
+        ``stop``: anytime refinement (:class:`StopRule`); without it every crop runs ``n_iter`` steps, as
+        one batch. ``return_features``: also the pooled refiner features (``PoseOutput.pooled``)."""
         s = self.input_size
         n_iter = self.n_iterations if n_iter is None else int(n_iter)
         if not 0 <= n_iter <= self.n_iterations:
@@ -126,20 +162,30 @@ class CRT6D(nn.Module):
                 gamma = G.t_to_gamma(init_t, box, K, s)
                 R_allo = G.ego_to_allo(init_R, init_t)
         Rs, ts, gs, kps, Ras = [], [], [], [], []
+        pools: list[torch.Tensor] = []
         locs, weights = [], []
+        B = int(obj_idx.shape[0])
 
-        def pose(R_allo, gamma):
+        def pose(R_allo, gamma, box, K, kp3d):
             with torch.autocast(dev.type, enabled=False):
                 t = G.gamma_to_t(gamma, box, K, s)
                 R = G.allo_to_ego(R_allo, t)
                 return R, t, G.project_points(kp3d, R, t, K)
 
-        def record(R_allo, gamma):
-            R, t, uv = pose(R_allo, gamma)
-            Rs.append(R); ts.append(t); gs.append(gamma); kps.append(uv); Ras.append(R_allo)
+        def record(R_allo, gamma, box, K, kp3d, rows=None):
+            """Append this step's poses; ``rows``: the batch rows they belong to (None: all B crops), the
+            other crops keep their last pose."""
+            R, t, uv = pose(R_allo, gamma, box, K, kp3d)
+            for lst, v in ((Rs, R), (ts, t), (gs, gamma), (kps, uv), (Ras, R_allo)):
+                if rows is None:
+                    lst.append(v)
+                else:
+                    full = lst[-1].clone()
+                    full[rows] = v.to(full.dtype)
+                    lst.append(full)
             return R, t, uv
 
-        _, _, uv = record(R_allo, gamma)
+        R_cur, t_cur, uv = record(R_allo, gamma, box, K, kp3d)
         if restart is not None:  # the cascade's start differs from the recorded iteration 0
             rR, rt, rmask = restart
             with torch.autocast(dev.type, enabled=False):
@@ -147,29 +193,92 @@ class CRT6D(nn.Module):
                 m = rmask.to(dev)[:, None]
                 gamma = torch.where(m, G.t_to_gamma(rt, box, K, s), gamma)
                 R_allo = torch.where(m[..., None], G.ego_to_allo(rR, rt), R_allo)
-            _, _, uv = pose(R_allo, gamma)
+            R_cur, t_cur, uv = pose(R_allo, gamma, box, K, kp3d)
         query0 = (self.query_kp.weight[None] + self.query_obj(obj_idx)[:, None]
                   + self.query_xyz(kp3d / self.diameters[obj_idx][:, None, None])).to(feats[0].dtype)
         query = query0
+        if return_features:
+            pools.append(torch.zeros(B, self.query_kp.weight.shape[1], device=dev))
+        rows = None  # batch rows of the crops still refining (None: all B, the batch is not cut)
+        n_run = torch.zeros(B, dtype=torch.long, device=dev) if stop is not None else None
+        codes = torch.zeros(B, dtype=torch.long, device=dev) if stop is not None else None
+        converged = None
         for i in range(n_iter):
+            if stop is not None:  # which crops stop before this step, and why; they leave the batch
+                cur = torch.arange(B, device=dev) if rows is None else rows
+                halt = torch.zeros(cur.shape[0], dtype=torch.bool, device=dev)
+                code = torch.full_like(cur, STOP_MAX_ITERATIONS)
+                if stop.max_iter is not None:
+                    halt |= stop.max_iter.to(dev)[cur] <= i
+                if converged is not None:
+                    c = converged & ~halt
+                    code[c] = STOP_CONVERGED
+                    halt |= c
+                if stop.before_step is not None and not bool(halt.all()):
+                    d = stop.before_step(i, cur)
+                    if d is not None:
+                        d = torch.as_tensor(d, dtype=torch.bool).to(dev) & ~halt
+                        code[d] = STOP_DEADLINE
+                        halt |= d
+                if bool(halt.any()):
+                    codes[cur[halt]] = code[halt]
+                    keep = (~halt).nonzero()[:, 0]
+                    if keep.numel() == 0:
+                        rows = cur[:0]
+                        break
+                    if stop.on_stop is not None:  # they are done: hand them over before the others go on
+                        gone = cur[halt]
+                        pick = lambda lst: torch.stack(lst, 1).index_select(0, gone)  # noqa: E731
+                        stop.on_stop(gone, PoseOutput(
+                            R=pick(Rs), t=pick(ts), gamma=pick(gs), kp2d=pick(kps), R_allo=pick(Ras),
+                            pooled=pick(pools) if return_features else None,
+                            n_run=n_run.index_select(0, gone), stop_code=codes.index_select(0, gone)))
+                    rows = cur[keep]
+                    feats = [f.index_select(0, keep) for f in feats]
+                    query0, query, kp3d = query0.index_select(0, keep), query.index_select(0, keep), kp3d.index_select(0, keep)
+                    box, K = box.index_select(0, keep), K.index_select(0, keep)
+                    R_allo, gamma, uv = R_allo.index_select(0, keep), gamma.index_select(0, keep), uv.index_select(0, keep)
+                    R_cur, t_cur = R_cur.index_select(0, keep), t_cur.index_select(0, keep)
             if self.detach_pose:
                 R_allo, gamma, uv = R_allo.detach(), gamma.detach(), uv.detach()
             ref = ((G.image_to_crop(uv, box, s) + 0.5) / s).clamp(-1.0, 2.0)
             refiner = self.refiners[i if len(self.refiners) > 1 else 0]
-            delta, query, loc, w = refiner(query0 if self.restart_query else query, ref, feats)
+            out = refiner(query0 if self.restart_query else query, ref, feats, return_pooled=return_features)
+            delta, query, loc, w = out[:4]
             delta = delta.float()
             with torch.autocast(dev.type, enabled=False):
                 R_allo = G.rot6d_to_matrix(delta[:, :6]) @ R_allo
                 gamma = torch.cat([gamma[:, :2] + delta[:, 6:8],
                                    (gamma[:, 2:3] * (1 + torch.tanh(delta[:, 8:9]))).clamp_min(_GZ_MIN)], dim=1)
-            _, _, uv = record(R_allo, gamma)
+            R_new, t_new, uv = record(R_allo, gamma, box, K, kp3d, rows)
+            if return_features:
+                if rows is None:
+                    pools.append(out[4].float())
+                else:
+                    full = torch.zeros_like(pools[0])
+                    full[rows] = out[4].float()
+                    pools.append(full)
+            if stop is not None:
+                n_run[slice(None) if rows is None else rows] += 1
+                if stop.min_deg is not None and stop.min_mm is not None:
+                    cur = torch.arange(B, device=dev) if rows is None else rows
+                    with torch.autocast(dev.type, enabled=False):
+                        moved_deg = G.rotation_angle_deg(R_cur, R_new)
+                        moved_mm = (t_new - t_cur).norm(dim=-1)
+                    converged = (moved_deg < stop.min_deg.to(dev)[cur]) & (moved_mm < stop.min_mm.to(dev)[cur])
+            R_cur, t_cur = R_new, t_new
             if return_attention:
                 locs.append(loc.float()); weights.append(w.float())
+        for lst in (Rs, ts, gs, kps, Ras) + ((pools,) if return_features else ()):
+            while len(lst) < n_iter + 1:  # every crop stopped early: repeat the last poses up to T
+                lst.append(lst[-1] if lst is not pools else torch.zeros_like(pools[0]))
         return PoseOutput(
             R=torch.stack(Rs, 1), t=torch.stack(ts, 1), gamma=torch.stack(gs, 1), kp2d=torch.stack(kps, 1),
             R_allo=torch.stack(Ras, 1),
             sampling_locations=locs if return_attention else None,
             attention_weights=weights if return_attention else None,
+            pooled=torch.stack(pools, 1) if return_features else None,
+            n_run=n_run, stop_code=codes,
         )
 
     def forward(self, images: torch.Tensor, obj_idx: torch.Tensor, box: torch.Tensor, K: torch.Tensor,

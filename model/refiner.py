@@ -75,11 +75,13 @@ class OSKFPT(nn.Module):
             self.head[-1].weight.normal_(0.0, 1e-3)
             self.head[-1].bias.copy_(torch.tensor([1.0, 0, 0, 0, 1.0, 0, 0, 0, 0]))
 
-    def forward(self, query: torch.Tensor, ref_points: torch.Tensor, features: list[torch.Tensor]):
+    def forward(self, query: torch.Tensor, ref_points: torch.Tensor, features: list[torch.Tensor],
+                return_pooled: bool = False):
         """query [B,K,d]; ref_points [B,K,2] normalised crop coords; features L x [B,d,H_l,W_l].
 
         Returns (delta [B,9] = dR rot6d (6) + dgamma (3), next_query Z~ [B,K,d],
-        sampling locations [B,K,H,L,P,2], attention weights [B,K,H,L,P]).
+        sampling locations [B,K,H,L,P,2], attention weights [B,K,H,L,P]); with ``return_pooled`` also the
+        pooled feature [B,d] that the output MLP reads (what the verification head sees of this step).
         """
         pos = sine_embedding(ref_points, self.d_model).to(query.dtype)
         qk = query + pos
@@ -88,5 +90,8 @@ class OSKFPT(nn.Module):
         z = self.norm2(q_s + self.drop(z))
         q_p = self.norm3(z + self.drop(self.self_attn2(z, z, z, need_weights=False)[0]))
         q_p = self.norm4(q_p + self.drop(self.ffn(q_p)))
-        delta = self.head(q_p.mean(dim=1))
+        pooled = q_p.mean(dim=1)
+        delta = self.head(pooled)
+        if return_pooled:
+            return delta, z, loc, w, pooled
         return delta, z, loc, w

@@ -18,7 +18,11 @@ times, interleaved, and prints medians (on a virtual machine whose speed swings,
 the time inside the model per second, summed over the model workers (up to workers x 100 %). Prints a markdown
 table, then the overload row (``--overload-clients`` REST clients that retry at once on 429: goodput) and
 the stream row (one gRPC stream of ``--stream-frames`` frames: frames/s, latency, the server's RSS at the
-start and end). Throughput depends on the machine: say which one when you quote it.
+start and end). With ``--overload-deadline-ms`` (default: the plain overload row's median latency; 0 = skip) the
+overload row runs twice more with that per-request deadline, ``options.until`` = all and = deadline: how many
+answers come back in time (200) and how many miss it (504), and the answered poses' mean iterations_run and
+stop reasons (anytime refinement: a deadline request gets fewer refinement steps instead of a 504).
+Throughput depends on the machine: say which one when you quote it.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ import argparse
 import asyncio
 import base64
 import json
+import math
 import os
 import platform
 import signal
@@ -90,6 +95,7 @@ class _RawHTTP:
                         f"Content-Length: {len(body)}\r\n\r\n").encode() + body
         self.reader: asyncio.StreamReader | None = None
         self.writer: asyncio.StreamWriter | None = None
+        self.body = b""  # the last response's body
 
     async def post(self) -> int:
         """Send the request, read the whole response; its status code (0: the connection failed)."""
@@ -103,7 +109,7 @@ class _RawHTTP:
                 lines = head.decode("latin-1").split("\r\n")
                 status = int(lines[0].split(" ", 2)[1])
                 fields = {k.strip().lower(): v.strip() for k, _, v in (ln.partition(":") for ln in lines[1:] if ln)}
-                await self.reader.readexactly(int(fields.get("content-length", "0")))
+                self.body = await self.reader.readexactly(int(fields.get("content-length", "0")))
                 if fields.get("connection", "").lower() == "close":
                     await self.close()
                 return status
@@ -200,17 +206,23 @@ async def _cell(transport: str, http_url: str, grpc_target: str, png: bytes, met
     }
 
 
-async def _overload(http_url: str, png: bytes, meta: dict, clients: int, duration: float) -> dict:
-    """``clients`` REST clients that retry at once on 429: goodput (answered crops/s) and rejections."""
+async def _overload(http_url: str, png: bytes, meta: dict, clients: int, duration: float,
+                    options: dict | None = None) -> dict:
+    """``clients`` REST clients that retry at once on 429: goodput (answered crops/s) and rejections;
+    ``options`` (e.g. a deadline and ``until``) go into every request, and the answers' iterations_run and
+    stop reasons are counted, their 504s (deadline exceeded) apart from the other failures."""
     import httpx
 
-    body = json.dumps({**meta, "image": base64.b64encode(png).decode()}).encode()
-    ok = rejected = failed = 0
+    opts = {**meta.get("options", {}), **(options or {})}
+    body = json.dumps({**meta, "options": opts, "image": base64.b64encode(png).decode()}).encode()
+    ok = rejected = failed = late = 0
+    steps: list[int] = []
+    reasons: dict[str, int] = {}
     lat: list[float] = []
     before = _model_stats(httpx.get(f"{http_url}/metrics", timeout=30).text)
 
     async def worker(stop_at: float) -> None:
-        nonlocal ok, rejected, failed
+        nonlocal ok, rejected, failed, late
         conn = _RawHTTP(*_host_port(http_url), "/v1/estimate", body)
         try:
             while time.monotonic() < stop_at:
@@ -219,8 +231,14 @@ async def _overload(http_url: str, png: bytes, meta: dict, clients: int, duratio
                 if status == 200:
                     ok += 1
                     lat.append(time.perf_counter() - t0)
+                    if options:
+                        for p in json.loads(conn.body).get("poses", ()):
+                            steps.append(int(p["iterations_run"]))
+                            reasons[p.get("stop_reason", "")] = reasons.get(p.get("stop_reason", ""), 0) + 1
                 elif status == 429:
                     rejected += 1  # and retry at once
+                elif status == 504:
+                    late += 1
                 else:
                     failed += 1
         finally:
@@ -235,6 +253,8 @@ async def _overload(http_url: str, png: bytes, meta: dict, clients: int, duratio
             "client_cpu_cores": client_cpu, "model_busy": (after[0] - before[0]) / elapsed,
             "mean_batch": (after[2] - before[2]) / max(after[1] - before[1], 1),
             "answered_per_s": ok / elapsed, "rejected_per_s": rejected / elapsed, "failed": failed,
+            "deadline_exceeded_per_s": late / elapsed, "options": opts,
+            "mean_iterations_run": float(np.mean(steps)) if steps else float("nan"), "stop_reasons": reasons,
             "p50_ms": float(np.percentile(lat, 50) * 1e3) if lat else float("nan"),
             "p99_ms": float(np.percentile(lat, 99) * 1e3) if lat else float("nan")}
 
@@ -438,6 +458,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--overload-clients", type=int, default=64,
                    help="the overload row: clients retrying at once on 429 (0 = skip)")
     p.add_argument("--overload-queue", type=int, default=64, help="server --max-queue in the overload row")
+    p.add_argument("--overload-deadline-ms", type=float, default=None,
+                   help="the overload row again with this per-request deadline, until=all and until=deadline "
+                        "(default: the plain overload row's median latency; 0 = skip)")
     p.add_argument("--stream-frames", type=int, default=500, help="frames of the stream row (0 = skip)")
     p.add_argument("--repeat", type=int, default=1,
                    help="measure every served cell (and the overload row) this many times, interleaved, each between "
@@ -509,6 +532,17 @@ def main(argv: list[str] | None = None) -> int:
                           f"{after:.1f} after)", file=sys.stderr)
                 extra["overload"] = _median_row(runs)
                 extra["overload"]["runs"] = runs
+                dl = args.overload_deadline_ms
+                if dl is None:
+                    dl = float(round(extra["overload"]["p50_ms"]))
+                if dl and math.isfinite(dl):
+                    for until in ("all", "deadline"):
+                        o = asyncio.run(_overload(url, png, meta, args.overload_clients, args.duration,
+                                                  {"deadline_ms": dl, "until": until}))
+                        extra[f"overload_deadline_{until}"] = o
+                        print(f"  overload {args.overload_clients} clients, deadline {dl:g} ms, until={until}: "
+                              f"{o['answered_per_s']:.1f} answered/s, {o['deadline_exceeded_per_s']:.1f} 504/s",
+                              file=sys.stderr)
             if args.stream_frames:
                 extra["stream"] = asyncio.run(_stream(target, png, meta, args.stream_frames, proc.pid))
         finally:
@@ -542,6 +576,16 @@ def main(argv: list[str] | None = None) -> int:
               f"{o['rejected_per_s']:.1f} rejected/s, p50 {o['p50_ms']:.1f} ms, p99 {o['p99_ms']:.1f} ms, "
               f"{o['failed']} failed; mean batch {o['mean_batch']:.1f}, model busy {100 * o['model_busy']:.0f}%, "
               f"generator CPU {o['client_cpu_cores']:.2f} cores" + _overload_vs_16(o, table))
+    for until in ("all", "deadline"):
+        o = extra.get(f"overload_deadline_{until}")
+        if o is None:
+            continue
+        print(f"\noverload with deadline_ms {o['options']['deadline_ms']:g}, until={until} (REST, {o['clients']} clients): "
+              f"{o['answered_per_s']:.1f} answered/s (200), {o['deadline_exceeded_per_s']:.1f}/s past the deadline "
+              f"(504), {o['rejected_per_s']:.1f} rejected/s (429), {o['failed']} other failures; goodput "
+              f"{o['goodput_crops_per_s']:.1f} crops/s, p50 {o['p50_ms']:.1f} ms, p99 {o['p99_ms']:.1f} ms; answered "
+              f"poses: mean iterations_run {o['mean_iterations_run']:.2f}, stop reasons "
+              + ", ".join(f"{k} {v}" for k, v in sorted(o["stop_reasons"].items())))
     if "stream" in extra:
         st = extra["stream"]
         print(f"\nstream (gRPC, {st['frames']} frames in order): {st['frames_per_s']:.1f} frames/s, "

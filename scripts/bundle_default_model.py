@@ -2,7 +2,8 @@
 
     python scripts/bundle_default_model.py RUN/model.safetensors [--note "..."] [--tie-refiners]
 
-The checkpoint keeps its config and object set; the extra metadata records where it came from.
+The checkpoint keeps its config, object set and verification head (if it has one; add one with
+``crt6d train-verifier``); the extra metadata records where it came from.
 """
 
 from __future__ import annotations
@@ -32,7 +33,8 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out) if args.out else default_checkpoint_path()
     extra = {k: v for k, v in loaded.meta.items() if k != "format"}
     extra.update({"bundled_from": str(args.checkpoint), "note": args.note, "weights_dtype": "bfloat16"})
-    save_checkpoint(out, loaded.model, loaded.config, loaded.objects, extra=extra, half=True)
+    # a verification head fitted to this network stays (tie_refiners makes another network and drops it)
+    save_checkpoint(out, loaded.model, loaded.config, loaded.objects, extra=extra, half=True, verifier=loaded.verifier)
     size = out.stat().st_size
     print(json.dumps({"out": str(out), "bytes": size, "objects": loaded.objects.obj_ids, **extra}, indent=2))
     if size > LIMIT:

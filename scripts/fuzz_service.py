@@ -1,26 +1,33 @@
 """Fuzz a real ``crt6d serve`` over both transports and print a summary table.
 
-REST: schemathesis generates cases from the served OpenAPI document for every operation, both request
-content types of ``POST /v1/estimate`` (JSON and multipart) and both generation modes (schema-valid and
-schema-violating). gRPC: hypothesis builds ``crt6d.v1`` protobuf messages (wild and near-valid numbers,
-images that are garbage, valid, header bombs or raw RGB of any claimed size) for ``Estimate``,
-``StreamEstimate`` and ``ListObjects``, plus bytes that are no protobuf message at all.
+REST: ``schemathesis run URL/openapi.json --checks all`` (with ``schemathesis.toml`` at the repository root:
+its hooks give generated estimate requests a decodable image, bboxes that overlap it and rotations as
+initial R, rules no schema can state), so every operation, both request content types of
+``POST /v1/estimate`` (JSON and multipart) and both generation modes (schema-valid and schema-violating)
+are checked: no 5xx, schema-valid bodies accepted, schema-violating ones refused, every status, content
+type, header and body as documented, undeclared methods answered 405 with ``Allow``. gRPC: hypothesis
+builds ``crt6d.v1`` protobuf messages (wild and near-valid numbers, images that are garbage, valid,
+header bombs or raw RGB of any claimed size) for ``Estimate``, ``StreamEstimate`` and ``ListObjects``,
+plus bytes that are no protobuf message at all.
 
-A server error is any 5xx (REST) or INTERNAL / UNKNOWN / DATA_LOSS (gRPC); the run fails (exit 1) when
-there is one, when the server is not healthy afterwards, or when its RSS grew by more than
-``--max-rss-growth-mb``. ::
+The run fails (exit 1) on any schemathesis failure, any REST 5xx or gRPC INTERNAL / UNKNOWN / DATA_LOSS,
+when the server is not healthy afterwards, or when its RSS grew by more than ``--max-rss-growth-mb``. ::
 
-    python scripts/fuzz_service.py                      # full run: 1000 cases per transport
+    python scripts/fuzz_service.py                      # full run: 1000 cases per REST operation, 1000 gRPC calls
     python scripts/fuzz_service.py --rest-cases 200 --grpc-cases 200 --seed 1
+    python scripts/fuzz_service.py --server http://127.0.0.1:8080 --grpc 127.0.0.1:50051 [--token T]
 
-Without ``--server`` it starts ``crt6d serve`` on a random-weight ``cpu``-preset checkpoint (free ports).
+Without ``--server`` it starts ``crt6d serve`` on a random-weight ``cpu``-preset checkpoint (free ports) and
+also checks that it exits cleanly on SIGTERM; with ``--server URL`` it fuzzes the server running there (REST,
+and gRPC when ``--grpc HOST:PORT`` is given), whose memory it does not watch.
 """
 
 from __future__ import annotations
 
 import argparse
-import base64
 import collections
+import contextlib
+import json
 import os
 import signal
 import socket
@@ -34,6 +41,7 @@ import zlib
 from pathlib import Path
 
 SERVER_ERRORS_GRPC = {"INTERNAL", "UNKNOWN", "DATA_LOSS"}
+SERVER_LIMITS = ["--max-image-bytes", "2000000", "--max-image-pixels", "4000000"]  # of the server it starts
 
 
 # ------------------------------------------------------------------------------------------- payloads
@@ -222,61 +230,51 @@ class ServerProcess:
 
 
 # ----------------------------------------------------------------------------------------- REST fuzzing
-def fuzz_rest(url: str, cases: int, seed: int, headers: dict | None = None) -> dict:
-    """schemathesis over every operation of the served schema; -> {"cases", "status": Counter, "errors": [...]}."""
-    import requests
-    import schemathesis
-    from hypothesis import HealthCheck, Phase, given, settings
-    from hypothesis import seed as hseed
-    from hypothesis import strategies as st
-    from schemathesis.generation import GenerationMode
+REPO = Path(__file__).resolve().parents[1]
 
+
+def fuzz_rest(url: str, cases: int, seed: int, headers: dict | None = None, timeout: float = 1800.0,
+              tls_verify: bool = True) -> dict:  # fmt: skip
+    """``schemathesis run URL/openapi.json -c all --seed SEED --max-examples CASES`` (every check; the hooks and
+    settings of ``schemathesis.toml``; ``cases`` per operation) -> {"cases", "status": Counter, "errors": [...],
+    "by_op", "returncode", "output"}. ``errors``: schemathesis's failures and every 5xx; the status counts come
+    from its HAR report."""
     headers = dict(headers or {})
-    schema = schemathesis.openapi.from_url(f"{url}/openapi.json", headers=headers)
-    strategies = []
-    for result in schema.get_all_operations():
-        op = result.ok()
-        media_types = schema.get_request_payload_content_types(op) or [None]
-        for mt in media_types:
-            modes = (GenerationMode.POSITIVE, GenerationMode.NEGATIVE) if mt else (GenerationMode.POSITIVE,)
-            for mode in modes:
-                weight = 3 if mt else 1
-                strategies += [op.as_strategy(mode, media_type=mt)] * weight
-    status: collections.Counter = collections.Counter()
-    by_op: collections.Counter = collections.Counter()
-    errors: list[str] = []
-    session = requests.Session()
-    png = small_png()
-
-    @hseed(seed)
-    @settings(max_examples=cases, database=None, deadline=None, phases=[Phase.generate],
-              suppress_health_check=list(HealthCheck), derandomize=False)  # fmt: skip
-    @given(case=st.one_of(strategies), valid_image=st.integers(0, 2))
-    def run(case, valid_image: int) -> None:
-        # two in three estimate cases carry a decodable image, so the numbers behind it get exercised too
-        if valid_image and isinstance(case.body, dict) and "image" in case.body:
-            case.body["image"] = png if "request" in case.body else base64.b64encode(png).decode()
-        try:
-            resp = case.call(base_url=url, session=session, headers=headers, timeout=60)
-        except requests.RequestException as exc:
-            status["transport-error"] += 1
-            errors.append(f"{case.method} {case.path}: {type(exc).__name__}: {exc}")
-            return
-        status[resp.status_code] += 1
-        media = getattr(case, "media_type", None) or ""
-        by_op[f"{case.method} {case.path} {media}".strip()] += 1
-        if resp.status_code >= 500:
-            errors.append(f"{case.method} {case.path} {media} -> {resp.status_code}: {resp.text[:300]}")
-        elif resp.status_code >= 400:
-            try:
-                ok = "error" in resp.json()
-            except ValueError:
-                ok = False
-            if not ok:
-                errors.append(f"{case.method} {case.path} -> {resp.status_code} without the error body: {resp.text[:200]}")
-
-    run()
-    return {"cases": sum(status.values()), "status": status, "errors": errors, "by_op": by_op}
+    with tempfile.TemporaryDirectory(prefix="crt6d-st-") as tmp:
+        har, report = Path(tmp) / "run.har", Path(tmp) / "run.json"
+        cmd = [sys.executable, "-m", "schemathesis.cli", "--config-file", str(REPO / "schemathesis.toml"), "--no-color",
+               "run", f"{url}/openapi.json", "--checks", "all", "--seed", str(seed), "--max-examples", str(cases),
+               "--workers", "1", "--request-timeout", "60", "--generation-database", "none", "--report", "har,json",
+               "--report-har-path", str(har), "--report-json-path", str(report)]  # fmt: skip
+        if not tls_verify:
+            cmd += ["--tls-verify", "false"]
+        for name, value in headers.items():
+            cmd += ["--header", f"{name}: {value}"]
+        # cwd: the hooks' path in schemathesis.toml is relative to the repository root
+        proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout)
+        output = proc.stdout + proc.stderr
+        status: collections.Counter = collections.Counter()
+        by_op: collections.Counter = collections.Counter()
+        errors: list[str] = []
+        entries = json.loads(har.read_text())["log"]["entries"] if har.exists() else []
+        for entry in entries:
+            req, code = entry["request"], entry["response"]["status"]
+            path = "/" + req["url"].split("://", 1)[-1].partition("/")[2]
+            media = next((h["value"] for h in req["headers"] if h["name"].lower() == "content-type"), "")
+            status[code] += 1
+            by_op[f"{req['method']} {path} {media.split(';')[0]}".strip()] += 1
+            if code >= 500:
+                text = (entry["response"].get("content") or {}).get("text") or ""
+                errors.append(f"{req['method']} {path} {media.split(';')[0]} -> {code}: {text[:300]}")
+        summary = json.loads(report.read_text()) if report.exists() else {}
+    for f in summary.get("failures", []):
+        errors.append(f"{f.get('code')} {f.get('title')}: {f.get('count')} ({', '.join(f.get('operations', []))})")
+    for e in summary.get("errors", []):
+        errors.append(f"schemathesis error: {str(e)[:300]}")
+    if proc.returncode != 0 and not errors:
+        errors.append(f"schemathesis exited with {proc.returncode}:\n{output[-2000:]}")
+    return {"cases": sum(status.values()), "status": status, "errors": errors, "by_op": by_op,
+            "returncode": proc.returncode, "output": output}  # fmt: skip
 
 
 # ----------------------------------------------------------------------------------------- gRPC fuzzing
@@ -416,43 +414,97 @@ def print_table(rows: list[tuple[str, dict, int, tuple[float, float, float]]]) -
         print(f"{name:<10} {res['cases']:>6} {errs:>14} {before:>15.1f} {peak:>8.1f} {after:>8.1f}  {st}")
 
 
+class RemoteServer:
+    """A server already running at ``url`` (REST) and ``target`` (gRPC, or None): fuzzed, not started or
+    stopped; its memory is not watched (it may run on another machine)."""
+
+    def __init__(self, url: str, target: str | None, tls_verify: bool = True) -> None:
+        self.url, self.target, self.tls_verify, self.pid = url.rstrip("/"), target, tls_verify, None
+
+    def healthy(self) -> bool:
+        import httpx
+
+        try:
+            return httpx.get(f"{self.url}/readyz", timeout=5, verify=self.tls_verify).status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    def stop(self) -> int:
+        return 0
+
+
+def _rss(pid: int | None) -> float:
+    return float("nan") if pid is None else rss_mb(pid)
+
+
+def run_fuzz(srv, rest_cases: int, grpc_cases: int, seed: int, token: str | None = None,
+             max_rss_growth_mb: float = 200.0, show_errors: int = 10) -> tuple[bool, dict]:  # fmt: skip
+    """Fuzz ``srv`` (a :class:`ServerProcess` or :class:`RemoteServer`) over both transports and print the table
+    -> (ok, {"rest": fuzz_rest's result, "grpc": fuzz_grpc's}); ok: no failure, no server error, the server
+    healthy afterwards and its RSS grown by at most ``max_rss_growth_mb``."""
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    metadata = (("authorization", f"Bearer {token}"),) if token else ()
+    start_rss = _rss(srv.pid)
+    t0 = time.monotonic()
+    rows, results = [], {}
+    if rest_cases:
+        with RssSampler(srv.pid) if srv.pid else contextlib.nullcontext() as s:
+            results["rest"] = fuzz_rest(srv.url, rest_cases, seed, headers, tls_verify=getattr(srv, "tls_verify", True))
+        rss = (s.before, s.peak, s.after) if s else (float("nan"),) * 3
+        rows.append(("REST", results["rest"], server_error_count(results["rest"], None)[0], rss))
+    if grpc_cases and srv.target:
+        with RssSampler(srv.pid) if srv.pid else contextlib.nullcontext() as s:
+            results["grpc"] = fuzz_grpc(srv.target, grpc_cases, seed, metadata)
+        rss = (s.before, s.peak, s.after) if s else (float("nan"),) * 3
+        rows.append(("gRPC", results["grpc"], server_error_count(None, results["grpc"])[1], rss))
+    elif grpc_cases:
+        print("gRPC: not fuzzed (no --grpc HOST:PORT given)")
+    healthy = srv.healthy()
+    end_rss = _rss(srv.pid)
+    print_table(rows)
+    for name, res in results.items():
+        print(f"{name} calls:", ", ".join(f"{k}: {v}" for k, v in sorted(res["by_op"].items())))
+    print(f"server healthy afterwards: {healthy}; RSS {start_rss:.1f} -> {end_rss:.1f} MiB "
+          f"(+{end_rss - start_rss:.1f}); {time.monotonic() - t0:.0f} s")  # fmt: skip
+    errors = [e for r in results.values() for e in r["errors"]]
+    for e in errors[:show_errors]:
+        print("  ", e)
+    if errors and "rest" in results and results["rest"]["returncode"] != 0:
+        print(results["rest"]["output"][-6000:])
+    bad = sum(r[2] for r in rows) + len(errors)
+    grew = end_rss - start_rss
+    return bad == 0 and healthy and not grew > max_rss_growth_mb, results  # nan (not watched) passes
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--rest-cases", type=int, default=1000)
-    p.add_argument("--grpc-cases", type=int, default=1000)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--rest-cases", type=int, default=1000, help="schemathesis --max-examples: cases per REST "
+                   "operation (0: no REST)")  # fmt: skip
+    p.add_argument("--grpc-cases", type=int, default=1000, help="gRPC calls (0: no gRPC)")
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--server", metavar="URL", help="fuzz the server running at URL (http://HOST:8080) instead of "
+                   "starting one")  # fmt: skip
+    p.add_argument("--grpc", metavar="HOST:PORT", help="with --server: its gRPC address (plaintext); without it "
+                   "only REST is fuzzed")  # fmt: skip
+    p.add_argument("--token", default=None, help="bearer token for both transports (a server with --auth-token-file)")
+    p.add_argument("--no-tls-verify", action="store_true", help="with an https --server: do not verify its certificate")
     p.add_argument("--checkpoint", type=Path, default=None, help="default: a random-weight cpu-preset checkpoint")
     p.add_argument("--max-rss-growth-mb", type=float, default=200.0)
     p.add_argument("--show-errors", type=int, default=10)
     args = p.parse_args(argv)
-    rows = []
-    with ServerProcess(args.checkpoint, extra=["--max-image-bytes", "2000000", "--max-image-pixels", "4000000"]) as srv:
-        start_rss = rss_mb(srv.pid)
-        t0 = time.monotonic()
-        results = {}
-        if args.rest_cases:
-            with RssSampler(srv.pid) as s:
-                results["rest"] = fuzz_rest(srv.url, args.rest_cases, args.seed)
-            rows.append(("REST", results["rest"], server_error_count(results["rest"], None)[0], (s.before, s.peak, s.after)))
-        if args.grpc_cases:
-            with RssSampler(srv.pid) as s:
-                results["grpc"] = fuzz_grpc(srv.target, args.grpc_cases, args.seed)
-            rows.append(("gRPC", results["grpc"], server_error_count(None, results["grpc"])[1], (s.before, s.peak, s.after)))
-        healthy = srv.healthy()
-        end_rss = rss_mb(srv.pid)
-        print_table(rows)
-        for name, res in results.items():
-            print(f"{name} calls:", ", ".join(f"{k}: {v}" for k, v in sorted(res["by_op"].items())))
-        print(f"server healthy afterwards: {healthy}; RSS {start_rss:.1f} -> {end_rss:.1f} MiB "
-              f"(+{end_rss - start_rss:.1f}); {time.monotonic() - t0:.0f} s")  # fmt: skip
-        errors = [e for r in results.values() for e in r["errors"]]
-        for e in errors[: args.show_errors]:
-            print("  ", e)
-        bad = sum(r[2] for r in rows) + len(errors)
-        ok = bad == 0 and healthy and end_rss - start_rss <= args.max_rss_growth_mb
-        if srv.stop() != 0:
-            ok = False
-            print("server did not exit cleanly on SIGTERM")
+    if args.grpc and not args.server:
+        p.error("--grpc needs --server (without it the script starts its own server, both ports)")
+    if args.server:
+        srv = RemoteServer(args.server, args.grpc, tls_verify=not args.no_tls_verify)
+        ok, _ = run_fuzz(srv, args.rest_cases, args.grpc_cases, args.seed, args.token, args.max_rss_growth_mb,
+                         args.show_errors)  # fmt: skip
+    else:
+        with ServerProcess(args.checkpoint, extra=SERVER_LIMITS) as srv:
+            ok, _ = run_fuzz(srv, args.rest_cases, args.grpc_cases, args.seed, args.token, args.max_rss_growth_mb,
+                             args.show_errors)  # fmt: skip
+            if srv.stop() != 0:
+                ok = False
+                print("server did not exit cleanly on SIGTERM")
     print("PASS" if ok else "FAIL")
     return 0 if ok else 1
 

@@ -26,6 +26,11 @@ Two threads do the work, so the model never waits for the host:
 
 With only ``run_batch(jobs)`` (no ``prepare``/``compute``) the assembly step just pops the jobs.
 
+Per-step scheduling (anytime refinement, ``early_results``): ``compute(prepared, deliver)`` may call
+``deliver(i, result)`` from the model thread for the batch's ``i``-th crop as soon as it stops refining
+(converged, or its deadline is near) while the other crops of the batch go on; that crop's future is
+resolved at once, not when the batch ends.
+
 Crops with different iteration counts or refine-only starts share a batch: the engine runs the backbone
 once over the whole batch and the refiners with the batch's largest iteration count, slicing each crop's
 trajectory (see :mod:`crt6d.service.engine`).
@@ -95,6 +100,7 @@ class Batcher:
         thread_name: str = "crt6d-model",
         model_thread: "ModelThread | None" = None,
         workers: int = 1,
+        early_results: bool = False,
     ) -> None:
         """``model_thread``: the pool whose threads run the model loop (one loop per thread of the pool);
         without it the batcher starts ``workers`` model threads of its own."""
@@ -110,6 +116,7 @@ class Batcher:
             prepare, compute = (lambda jobs: jobs), run_batch
         self._prepare = prepare
         self._compute = compute
+        self._early = bool(early_results) and run_batch is None
         self.max_batch_size = max_batch_size
         self.max_delay_s = max_delay_s
         self.max_queue = max_queue
@@ -367,7 +374,13 @@ class Batcher:
                 try:
                     if error is not None:
                         raise error
-                    results = self._compute(prepared)
+                    if self._early:
+                        def deliver(i: int, res, live=live) -> None:
+                            self._resolve([(live[i], res, None)])
+
+                        results = self._compute(prepared, deliver)
+                    else:
+                        results = self._compute(prepared)
                     if len(results) != len(live):
                         raise RuntimeError(f"model returned {len(results)} results for {len(live)} jobs")
                     outcomes += [(job, res, None) for job, res in zip(live, results)]

@@ -66,6 +66,24 @@ class ServiceConfig(BaseSettings):
         "newest frame when the model is behind and reports the skipped ones (dropped_frame_ids); a call's "
         "crt6d-stream-mode metadata overrides it",
     )
+    stream_max_tracks: int = Field(
+        32, ge=1, description="gRPC stream tracking (options.track): tracks one stream holds at most; a new detection "
+        "beyond it ends the track a detection confirmed longest ago, or gets a pose without a track (and a warning)",
+    )
+    track_iterations: int = Field(
+        1, ge=0, description="tracking: refinement iterations of a pose refined from its track's last pose when "
+        "options.iterations is unset (detections run all iterations)",
+    )
+    track_min_confidence: float = Field(
+        0.0, ge=0.0, le=1.0, description="tracking: a track whose pose confidence falls below this ends (0 = never; "
+        "options.track_min_confidence overrides it; checkpoints without a verification head give no confidence, "
+        "then only the box and sanity rules end a track)",
+    )
+    track_smoothing: float = Field(
+        1.0, gt=0.0, le=1.0, description="tracking: share of the way from a tracked pose's last pose to its refined "
+        "one that it takes each frame (1 = the refined pose; lower damps the refiner's frame-to-frame noise and "
+        "lags the motion)",
+    )
     grpc_max_concurrent_rpcs: int = Field(
         64, ge=1, description="gRPC calls (streams included) served at once; more get RESOURCE_EXHAUSTED"
     )
@@ -75,6 +93,48 @@ class ServiceConfig(BaseSettings):
     )
     http_max_concurrent_requests: int = Field(
         64, ge=1, description="REST estimate requests (reading, decoding, queued) at once; more get 429"
+    )
+
+    # slow clients (docs/architecture.md#slow-clients-and-connection-limits)
+    http_header_timeout_s: float = Field(
+        10.0, gt=0.0, description="REST: a request's line and headers must be complete this long after the "
+        "connection opened or the request's first byte; else 408 and the connection closes",
+    )
+    http_body_min_rate: float = Field(
+        1024.0, ge=0.0, description="REST: bytes/s a request body must average once http_body_grace_s have "
+        "passed since its headers; slower: 408 and the connection closes (0 = no minimum)",
+    )
+    http_body_grace_s: float = Field(10.0, ge=0.0, description="REST: time a body may take before http_body_min_rate applies")
+    http_max_connections: int = Field(
+        1024, ge=1, description="REST: open connections; a request on any connection beyond them gets 503 and the "
+        "connection closes",
+    )
+    grpc_max_connections: int = Field(
+        1024, ge=1, description="gRPC: open connections; one beyond them is closed as soon as it is accepted",
+    )
+    grpc_max_streams_per_connection: int = Field(
+        100, ge=1, description="gRPC: concurrent calls on one connection (HTTP/2 SETTINGS_MAX_CONCURRENT_STREAMS)"
+    )
+    grpc_handshake_timeout_s: float = Field(
+        10.0, gt=0.0, description="gRPC: a connection must finish TLS and send the HTTP/2 preface within this; else "
+        "it is closed",
+    )
+    grpc_max_connection_idle_s: float | None = Field(
+        300.0, gt=0.0, description="gRPC: a connection without calls this long is closed (GOAWAY); None = never"
+    )
+    grpc_max_connection_age_s: float | None = Field(
+        1800.0, gt=0.0, description="gRPC: a connection older than this (jittered by 10 percent) takes no new calls "
+        "(GOAWAY; clients reconnect, which rebalances them); None = no limit",
+    )
+    grpc_max_connection_age_grace_s: float | None = Field(
+        None, ge=0.0, description="gRPC: calls still running on a connection past its max age get this long, then it "
+        "closes; None = until they end (long StreamEstimate calls are not cut)",
+    )
+    grpc_keepalive_time_s: float = Field(
+        7200.0, gt=0.0, description="gRPC: the server pings a connection silent this long (dead peers are dropped)"
+    )
+    grpc_keepalive_timeout_s: float = Field(
+        20.0, gt=0.0, description="gRPC: a keepalive ping not answered within this closes the connection"
     )
 
     # security
@@ -102,7 +162,10 @@ class ServiceConfig(BaseSettings):
     max_iterations: int | None = Field(
         None, ge=0, description="upper bound of options.iterations (None = the model's refiner count)"
     )
-    rotation_tolerance: float = Field(1e-3, gt=0.0, description="max |R^T R - I| entry of an initial R")
+    rotation_tolerance: float = Field(
+        1e-2, gt=0.0, description="max |R^T R - I| entry of an initial R; one within it but not orthonormal (beyond "
+        "1e-6) is projected onto the nearest rotation and its pose carries a warning",
+    )
     default_deadline_ms: float | None = Field(None, gt=0.0, description="deadline of requests that set none")
     max_deadline_ms: float = Field(600_000.0, gt=0.0, description="largest options.deadline_ms accepted")
 

@@ -20,11 +20,13 @@ values that overflow; a pose that still comes out non-finite fails the request w
 from __future__ import annotations
 
 import asyncio
+import inspect
 import logging
 import math
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
+from typing import NamedTuple
 
 import numpy as np
 
@@ -61,6 +63,7 @@ from crt6d.service.schemas import (
     ModelInfo,
     ObjectInfo,
     PoseResult,
+    RejectedPose,
     Timing,
     TraceStep,
 )
@@ -80,6 +83,16 @@ LIMITS = {
     "frame_id": 2**64 - 1,  # the gRPC field is uint64
 }
 
+#: [lo, hi] of each entry of a row-major K: focal lengths, skew and principal point, a zero below fx and
+#: the last row 0 0 1 (to float round-off). Compared as written, so that the OpenAPI document (which
+#: states these bounds, see ``rest.py``) and the server agree at the boundaries too.
+_P = LIMITS["pixel_coord"]
+K_BOUNDS = (
+    LIMITS["focal"], (-_P, _P), (-_P, _P),
+    (-1e-9, 1e-9), LIMITS["focal"], (-_P, _P),
+    (-1e-6, 1e-6), (-1e-6, 1e-6), (1.0 - 1e-6, 1.0 + 1e-6),
+)  # fmt: skip
+
 
 def _finite_list(values, n: int, field: str, exc: type[ServiceError], what: str) -> np.ndarray:
     try:
@@ -98,15 +111,17 @@ def validate_camera(camera: CameraInput | None) -> np.ndarray:
     if camera is None:
         raise InvalidCamera("camera intrinsics are required (fx, fy, cx, cy or K)", field="camera")
     if camera.K is not None and len(camera.K) > 0:
-        K = _finite_list(camera.K, 9, "camera.K", InvalidCamera, "row-major 3x3").reshape(3, 3)
-        lo, hi = LIMITS["focal"]
-        if not (lo <= K[0, 0] <= hi and lo <= K[1, 1] <= hi):
+        k = _finite_list(camera.K, 9, "camera.K", InvalidCamera, "row-major 3x3")
+        bad = {i for i, (lo, hi) in enumerate(K_BOUNDS) if not lo <= k[i] <= hi}
+        K = k.reshape(3, 3)
+        if bad & {0, 4}:
+            lo, hi = LIMITS["focal"]
             raise InvalidCamera(
                 f"focal lengths K[0], K[4] must be in [{lo:g}, {hi:g}] px, got {K[0, 0]}, {K[1, 1]}", field="camera.K"
             )
-        if not np.allclose(K[2], [0.0, 0.0, 1.0], atol=1e-6) or abs(K[1, 0]) > 1e-9:
+        if bad & {3, 6, 7, 8}:
             raise InvalidCamera(f"must be a pinhole matrix with last row 0 0 1, got {K.tolist()}", field="camera.K")
-        if max(abs(K[0, 1]), abs(K[0, 2]), abs(K[1, 2])) > LIMITS["pixel_coord"]:
+        if bad:
             raise InvalidCamera(f"skew and principal point must be within +-{LIMITS['pixel_coord']:g} px", field="camera.K")
         return K
     values = {}
@@ -139,8 +154,28 @@ def validate_iterations(options: EstimateOptions, max_iterations: int) -> int:
     return int(it)
 
 
-def validate_pose(pose, field: str, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
-    """-> (R [3,3], t [3]) or raises InvalidPose naming ``field.R`` / ``field.t``."""
+#: an initial R closer than this to orthonormal (max |R^T R - I|) is used as given (float round-off)
+ORTHONORMAL_EPS = 1e-6
+
+
+class ValidPose(NamedTuple):
+    R: np.ndarray  # [3,3] a rotation (orthonormal to ORTHONORMAL_EPS, det +1)
+    t: np.ndarray  # [3] mm
+    warning: str | None  # set when R was projected onto the nearest rotation
+
+
+def nearest_rotation(R: np.ndarray) -> np.ndarray:
+    """The rotation closest to ``R`` [3,3] in the Frobenius norm: ``U diag(1, 1, det(U V^T)) V^T`` from
+    the SVD ``R = U S V^T``."""
+    U, _, Vt = np.linalg.svd(R)
+    return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+
+
+def validate_pose(pose, field: str, tolerance: float) -> ValidPose:
+    """-> (R [3,3], t [3], warning) or raises InvalidPose naming ``field.R`` / ``field.t``. An R within
+    ``tolerance`` of orthonormal (max |R^T R - I|) but not within :data:`ORTHONORMAL_EPS` - a rotation
+    written with few digits, or another system's rounding - is replaced by :func:`nearest_rotation` and
+    ``warning`` says so; beyond ``tolerance``, or a reflection, is refused."""
     R = _finite_list(pose.R, 9, f"{field}.R", InvalidPose, "row-major rotation").reshape(3, 3)
     err = np.abs(R.T @ R - np.eye(3)).max()
     if err > tolerance or np.linalg.det(R) <= 0:
@@ -149,6 +184,13 @@ def validate_pose(pose, field: str, tolerance: float) -> tuple[np.ndarray, np.nd
             f"tolerance {tolerance:g})",
             field=f"{field}.R",
         )
+    warning = None
+    if err > ORTHONORMAL_EPS:
+        R = nearest_rotation(R)
+        warning = (
+            f"{field}.R: not orthonormal (max |R^T R - I| = {err:.2g}, tolerance {tolerance:g}); "
+            f"projected onto the nearest rotation, which iteration 0 holds"
+        )
     t = _finite_list(pose.t, 3, f"{field}.t", InvalidPose, "translation in mm")
     if t[2] < LIMITS["min_depth"]:
         raise InvalidPose(
@@ -156,7 +198,7 @@ def validate_pose(pose, field: str, tolerance: float) -> tuple[np.ndarray, np.nd
         )
     if np.abs(t).max() > LIMITS["translation"]:
         raise InvalidPose(f"components must be within +-{LIMITS['translation']:g} mm, got {t.tolist()}", field=f"{field}.t")
-    return R, t
+    return ValidPose(R, t, warning)
 
 
 def validate_bbox(bbox, field: str) -> np.ndarray:
@@ -177,14 +219,67 @@ def check_bbox_in_image(b: np.ndarray, width: int, height: int, field: str) -> N
         raise InvalidBBox(f"{b.tolist()} lies outside the {width}x{height} image", field=field)
 
 
+#: anytime refinement (docs/architecture.md#anytime-refinement): ``options.until`` and its defaults
+UNTIL_MODES = ("all", "converged", "deadline")
+#: converged: the last update rotated the pose by less than this (degrees) and moved it by less than this (mm).
+#: Chosen on renders (docs/training.md, 2026-12-23): the largest pair of the grid whose ADD(-S)@0.1d stays
+#: within 0.5 points of every step on each render set; the bundled refiner's steps rarely get smaller.
+DEFAULT_MIN_UPDATE_DEG = 6.0
+DEFAULT_MIN_UPDATE_MM = 12.0
+#: deadline mode: refinement ends this long before the request's deadline (at least), so that the answer
+#: still leaves in time: max(DEADLINE_MARGIN_S, DEADLINE_MARGIN_SHARE x the request's budget)
+DEADLINE_MARGIN_S = 0.005
+DEADLINE_MARGIN_SHARE = 0.05
+
+
+class Anytime(NamedTuple):
+    until: str
+    min_update_deg: float
+    min_update_mm: float
+    min_confidence: float | None
+
+
+def validate_anytime(options: EstimateOptions, has_confidence: bool) -> Anytime:
+    """``options.until``, ``min_update_deg``, ``min_update_mm`` and ``min_confidence``, checked."""
+    until = options.until or "all"
+    if until not in UNTIL_MODES:
+        raise InvalidOption(f"must be one of {', '.join(UNTIL_MODES)}, got {options.until!r}", field="options.until")
+    values = {}
+    for name, default in (("min_update_deg", DEFAULT_MIN_UPDATE_DEG), ("min_update_mm", DEFAULT_MIN_UPDATE_MM)):
+        v = getattr(options, name)
+        if v is None:
+            values[name] = default
+            continue
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            raise InvalidOption(f"must be a finite number >= 0, got {v!r}", field=f"options.{name}")
+        values[name] = float(v)
+    mc = options.min_confidence
+    if mc is not None:
+        if isinstance(mc, bool) or not isinstance(mc, (int, float)) or not math.isfinite(mc) or not 0 <= mc <= 1:
+            raise InvalidOption(f"must be a number in [0, 1], got {mc!r}", field="options.min_confidence")
+        if not has_confidence:
+            raise InvalidOption("this model has no verification head, so its poses have no confidence "
+                                "(model.confidence is false)", field="options.min_confidence")
+        mc = float(mc)
+    return Anytime(until, values["min_update_deg"], values["min_update_mm"], mc)
+
+
 class _Parsed:
     """A request after the image-independent validation."""
 
-    __slots__ = ("K", "n_iter", "obj_idx", "bboxes", "scores", "init", "deadline")
+    __slots__ = ("K", "n_iter", "obj_idx", "bboxes", "scores", "init", "deadline", "anytime", "budget")
 
-    def __init__(self, K, n_iter, obj_idx, bboxes, scores, init, deadline):
+    def __init__(self, K, n_iter, obj_idx, bboxes, scores, init, deadline, anytime=None, budget=None):
         self.K, self.n_iter, self.obj_idx, self.bboxes = K, n_iter, obj_idx, bboxes
         self.scores, self.init, self.deadline = scores, init, deadline
+        self.anytime = anytime if anytime is not None else Anytime("all", 0.0, 0.0, None)
+        self.budget = budget  # seconds from arrival to the deadline (None: no deadline)
+
+    def refine_deadline(self) -> float | None:
+        """When a ``deadline`` crop's refinement must end (None: no deadline)."""
+        if self.deadline is None:
+            return None
+        return self.deadline - max(DEADLINE_MARGIN_S, DEADLINE_MARGIN_SHARE * (self.budget or 0.0))
 
 
 # -------------------------------------------------------------------------------------------------- service
@@ -215,6 +310,7 @@ class PoseService:
             metrics=self.metrics,
             model_thread=model_thread,
             workers=config.model_workers or 1,
+            early_results=self._early_results,
         )
         self._pool = ThreadPoolExecutor(config.decode_workers, thread_name_prefix="crt6d-decode")
         self._decoding = 0  # requests waiting for or in the decode pool (bounded by max_decode_queue)
@@ -230,6 +326,7 @@ class PoseService:
                 "preset": info.preset, "input_size": info.input_size, "n_refiners": info.n_refiners,
                 "checkpoint": info.checkpoint, "checkpoint_sha256": info.checkpoint_sha256[:16],
                 "device": info.device, "precision": info.precision, "random_weights": info.random_weights,
+                "confidence": info.confidence,
                 "n_objects": len(engine.objects.obj_ids),
             }
         )
@@ -340,10 +437,12 @@ class PoseService:
             self.metrics.rejected.labels(reason=mapping_for(error).reason).inc()
 
     # ----------------------------------------------------------------------------------------- estimate
-    async def estimate(self, request: EstimateRequest, transport: str = "internal") -> EstimateResult:
+    async def estimate(self, request: EstimateRequest, transport: str = "internal", track=None) -> EstimateResult:
+        """``track``: (TrackSet, FrameTurn) of a gRPC stream's tracking frame (``service/tracking.py``); a
+        request with ``options.track`` and no stream is refused."""
         started = time.monotonic()
         try:
-            result = await self._estimate(request, started)
+            result = await self._estimate(request, started, track)
         except asyncio.CancelledError:
             self.metrics.observe_request(transport, "CANCELLED", time.monotonic() - started)
             raise
@@ -359,7 +458,7 @@ class PoseService:
         self.record(transport, None, started)
         return result
 
-    async def _estimate(self, request: EstimateRequest, started: float) -> EstimateResult:
+    async def _estimate(self, request: EstimateRequest, started: float, track=None) -> EstimateResult:
         if self._draining:
             raise Draining("server is shutting down")
         if not self._ready:
@@ -367,7 +466,7 @@ class PoseService:
         self._inflight += 1
         self.metrics.inflight.set(self._inflight)
         try:
-            return await self._run(request, started)
+            return await self._run(request, started, track)
         finally:
             self._inflight -= 1
             self.metrics.inflight.set(self._inflight)
@@ -378,6 +477,7 @@ class PoseService:
         cfg = self.config
         opts = request.options or EstimateOptions()
         n_iter = validate_iterations(opts, self.max_iterations)
+        anytime = validate_anytime(opts, self.engine.info.confidence)
         budgets = []
         if opts.deadline_ms is not None:
             d = opts.deadline_ms
@@ -417,7 +517,8 @@ class PoseService:
                 None if det.initial_pose is None
                 else validate_pose(det.initial_pose, f"{f}.initial_pose", cfg.rotation_tolerance)
             )
-        return _Parsed(K, n_iter, obj_idx, np.array(bboxes).reshape(-1, 4), scores, init, deadline)
+        return _Parsed(K, n_iter, obj_idx, np.array(bboxes).reshape(-1, 4), scores, init, deadline, anytime,
+                       min(budgets) if budgets else None)
 
     def _decoded(self) -> None:
         self._decoding -= 1
@@ -441,9 +542,19 @@ class PoseService:
         if n > self.batcher.free:
             raise self.batcher.queue_full(n)
 
-    async def _run(self, request: EstimateRequest, started: float) -> EstimateResult:
+    async def _run(self, request: EstimateRequest, started: float, track=None) -> EstimateResult:
         opts = request.options or EstimateOptions()
+        if opts.track is not True and opts.track is not False:
+            raise InvalidOption(f"must be a boolean, got {opts.track!r}", field="options.track")
+        if opts.track and track is None:
+            raise InvalidOption("tracking needs a stream: send the frames through gRPC StreamEstimate (REST and "
+                                "the unary Estimate have no stream, so nothing to track)", field="options.track")
         parsed = self._parse(request, started)
+        if opts.track:
+            from crt6d.service.tracking import run_tracked  # noqa: PLC0415 - tracking imports this module
+
+            tracks, turn = track
+            return await run_tracked(self, request, parsed, turn, tracks, started)
         # admission before work: the crops' queue slots are held before the image is decoded, so a full
         # queue answers at once and decodes nothing; they go back when the request ends early
         n = len(parsed.obj_idx)
@@ -471,9 +582,12 @@ class PoseService:
             jobs = [
                 CropJob(
                     crop=crops[i], obj_idx=parsed.obj_idx[i], box=boxes[i], K=parsed.K, n_iter=parsed.n_iter,
-                    init_R=None if parsed.init[i] is None else parsed.init[i][0],
-                    init_t=None if parsed.init[i] is None else parsed.init[i][1],
+                    init_R=None if parsed.init[i] is None else parsed.init[i].R,
+                    init_t=None if parsed.init[i] is None else parsed.init[i].t,
                     keypoints=opts.trace and opts.trace_keypoints, deadline=parsed.deadline,
+                    bbox=parsed.bboxes[i], until=parsed.anytime.until,
+                    min_update_deg=parsed.anytime.min_update_deg, min_update_mm=parsed.anytime.min_update_mm,
+                    refine_deadline=parsed.refine_deadline() if parsed.anytime.until == "deadline" else None,
                 )
                 for i in range(len(crops))
             ]
@@ -488,6 +602,8 @@ class PoseService:
                     fut.cancel()  # no-op when done; frees the slots of still-queued crops at once
         for i, r in enumerate(results):
             parts = (r.R, r.t) if r.kp2d is None else (r.R, r.t, r.kp2d)
+            if getattr(r, "confidence", None) is not None:
+                parts = (*parts, r.confidence)
             if not all(np.isfinite(p).all() for p in parts):
                 raise NonFinitePose(
                     "the model's estimate for this detection is not finite (NaN or infinity); "
@@ -497,6 +613,18 @@ class PoseService:
         finished = time.monotonic()
         self.metrics.observe_stage("total", finished - started)
         poses = [self._pose(request.detections[i], parsed, i, r, opts) for i, r in enumerate(results)]
+        rejected = []
+        mc = parsed.anytime.min_confidence
+        if mc is not None:  # below min_confidence: listed as rejected, with the reason, never dropped silently
+            kept = []
+            for p in poses:
+                if p.confidence is not None and p.confidence < mc:
+                    rejected.append(RejectedPose(detection=p.detection, obj_id=p.obj_id, bbox=p.bbox,
+                                                 confidence=p.confidence,
+                                                 reason=f"confidence {p.confidence:.3g} below min_confidence {mc:g}"))
+                else:
+                    kept.append(p)
+            poses = kept
         timing = Timing(
             decode_ms=(decoded - started) * 1e3,
             queue_ms=max((r.queue_s for r in results), default=0.0) * 1e3,
@@ -505,23 +633,29 @@ class PoseService:
         )
         return EstimateResult(
             poses=poses, timing=timing, model=self.engine.info,
-            request_id=request.request_id, frame_id=request.frame_id,
+            request_id=request.request_id, frame_id=request.frame_id, rejected=rejected,
         )
 
     @staticmethod
     def _pose(det: DetectionInput, parsed: _Parsed, i: int, r: CropResult, opts: EstimateOptions) -> PoseResult:
         trace = None
+        conf = getattr(r, "confidence", None)
         if opts.trace:
             trace = [
                 TraceStep(
                     iteration=k, R=r.R[k].reshape(9).tolist(), t=r.t[k].tolist(),
                     keypoints=None if r.kp2d is None else r.kp2d[k].tolist(),
+                    confidence=None if conf is None else float(conf[k]),
                 )
                 for k in range(len(r.R))
             ]
+        init = parsed.init[i]
         return PoseResult(
             obj_id=int(det.obj_id), bbox=parsed.bboxes[i].tolist(), R=r.R[-1].reshape(9).tolist(),
             t=r.t[-1].tolist(), score=parsed.scores[i], iterations_run=len(r.R) - 1, trace=trace,
+            warnings=[init.warning] if init is not None and init.warning else None,
+            confidence=None if conf is None else float(conf[-1]),
+            stop_reason=getattr(r, "stop_reason", "max_iterations"), detection=i,
         )
 
     # ------------------------------------------------------------------------- assembly and model threads
@@ -530,8 +664,19 @@ class PoseService:
         prepare = getattr(self.engine, "prepare", None)
         return jobs if prepare is None else prepare(jobs)
 
-    def _run_batch(self, jobs: list[CropJob]) -> list[CropResult]:
-        results, timing = self.engine.run_batch(jobs)
+    @property
+    def _early_results(self) -> bool:
+        """The engine can hand over a crop's result as soon as it stops refining (``deliver``)."""
+        try:
+            return "deliver" in inspect.signature(self.engine.run_batch).parameters
+        except (TypeError, ValueError):
+            return False
+
+    def _run_batch(self, jobs: list[CropJob], deliver=None) -> list[CropResult]:
+        if deliver is not None:
+            results, timing = self.engine.run_batch(jobs, deliver)
+        else:
+            results, timing = self.engine.run_batch(jobs)
         if not self._ready:  # warm-up batches stay out of the metrics
             return results
         m = self.metrics

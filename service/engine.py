@@ -56,8 +56,9 @@ class Engine:
         checkpoint: str = "",
         checkpoint_sha256: str = "",
         random_weights: bool = False,
+        verifier: torch.nn.Module | None = None,
     ) -> None:
-        self.core = InferenceCore(model, objects, device, autocast_dtype, channels_last, compile)
+        self.core = InferenceCore(model, objects, device, autocast_dtype, channels_last, compile, verifier)
         self._copy_stream = None  # CUDA: the host-to-device stream of the assembly thread
         self.model = self.core.model
         self.objects = objects
@@ -76,6 +77,7 @@ class Engine:
             device=str(self.device),
             precision=self.core.precision,
             random_weights=random_weights,
+            confidence=self.core.has_confidence,
         )
 
     # ------------------------------------------------------------------------------------------ queries
@@ -138,21 +140,37 @@ class Engine:
         obj_idx = torch.tensor([int(c.obj_idx) for c in jobs], dtype=torch.long).to(self.device)
         return obj_idx, core._tensor([c.box for c in jobs]), core._tensor([c.K for c in jobs])
 
-    def run_batch(self, jobs: list[CropJob]) -> tuple[list[CropResult], BatchTiming]:
-        """Run the model on ``jobs`` (model thread only); ``jobs`` from :meth:`prepare` come assembled."""
-        if isinstance(jobs, PreparedBatch) and jobs.tensors is not None:
-            outs, timing = self._run_prepared(jobs)
-        else:
-            outs, timing = self.core.run(jobs)
-        t0_queue = [j.enqueued_at for j in jobs]
-        start = time.monotonic() - timing.total_s
-        results = [
-            CropResult(R=o.R, t=o.t, kp2d=o.kp2d, queue_s=start - q, compute_s=timing.total_s, batch_size=len(jobs))
-            for o, q in zip(outs, t0_queue)
-        ]
-        return results, timing
+    def run_batch(self, jobs: list[CropJob], deliver=None) -> tuple[list[CropResult], BatchTiming]:
+        """Run the model on ``jobs`` (model thread only); ``jobs`` from :meth:`prepare` come assembled.
+        ``deliver(i, result)``: called for job ``i`` as soon as it stops refining while the others of the
+        batch go on (anytime refinement: its result need not wait for the batch); every job is in the
+        returned list too."""
+        start = time.monotonic()
+        n = len(jobs)
 
-    def _run_prepared(self, batch: "PreparedBatch") -> tuple[list[CropOutput], BatchTiming]:
+        def result(o: CropOutput, job, compute_s: float) -> CropResult:
+            return CropResult(R=o.R, t=o.t, kp2d=o.kp2d, queue_s=start - job.enqueued_at, compute_s=compute_s,
+                              batch_size=n, confidence=o.confidence, iterations_run=o.iterations_run,
+                              stop_reason=o.stop_reason)
+
+        on_done = None
+        if deliver is not None:
+            def on_done(i: int, o: CropOutput) -> None:
+                deliver(i, result(o, jobs[i], time.monotonic() - start))
+
+        if isinstance(jobs, PreparedBatch) and jobs.tensors is not None:
+            outs, timing = self._run_prepared(jobs, on_done)
+        else:
+            outs, timing = self.core.run_packed(jobs, *self._pack(jobs), on_done=on_done) if on_done else self.core.run(jobs)
+        start = time.monotonic() - timing.total_s
+        return [result(o, j, timing.total_s) for o, j in zip(outs, jobs)], timing
+
+    def _pack(self, jobs):
+        core = self.core
+        with torch.inference_mode():
+            return (core.pack([j.crop for j in jobs]), *self._small_tensors(jobs))
+
+    def _run_prepared(self, batch: "PreparedBatch", on_done=None) -> tuple[list[CropOutput], BatchTiming]:
         """:meth:`InferenceCore.run_packed` on the tensors that :meth:`prepare` assembled."""
         dev = self.device
         with torch.inference_mode():
@@ -161,7 +179,7 @@ class Engine:
             if dev.type == "cuda":  # the tensors came from another stream: keep them alive for this one
                 for t in batch.tensors:
                     t.record_stream(torch.cuda.current_stream(dev))
-        return self.core.run_packed(list(batch), *batch.tensors)
+        return self.core.run_packed(list(batch), *batch.tensors, on_done=on_done)
 
 
 class PreparedBatch(list):
@@ -214,6 +232,7 @@ def load_engine(
         checkpoint=checkpoint.name,
         checkpoint_sha256=file_sha256(checkpoint),
         random_weights=random_weights,
+        verifier=loaded.verifier,
     )
 
 

@@ -2,7 +2,9 @@
 
 A thin converter: :func:`request_from_proto` / :func:`result_to_proto` and :class:`PoseService` do the
 work. Unary errors abort with the status of the one error table; trailing metadata carries
-``crt6d-field``, ``crt6d-reason`` and (queue full) ``retry-after`` seconds. ``StreamEstimate`` runs up
+``crt6d-field``, ``crt6d-reason`` and (queue full) ``retry-after`` seconds with the same wait as
+``grpc-retry-pushback-ms``, which a channel with a ``retryPolicy`` (``deploy/grpc-service-config.json``)
+honours by itself (the other RESOURCE_EXHAUSTED rows, a request too large, send ``-1``: do not retry). ``StreamEstimate`` runs up
 to ``stream_max_inflight`` frames of a stream at once (they batch with each other and with other
 clients), answers strictly in frame order, and reports a bad frame in-band (``Error``) without ending
 the stream.
@@ -30,6 +32,7 @@ from crt6d.proto.crt6d.v1 import pose_pb2, pose_service_pb2, pose_service_pb2_gr
 from crt6d.service.core import PoseService
 from crt6d.service.errors import InvalidArgument, QueueFull, ServiceError, Unauthenticated, as_service_error, mapping_for, new_request_id
 from crt6d.service.security import TokenAuth, grpc_method_is_open, read_pem
+from crt6d.service.tracking import TrackSet
 from crt6d.service.schemas import (
     CameraInput,
     DetectionInput,
@@ -45,6 +48,7 @@ log = logging.getLogger(__name__)
 
 STREAM_MODE_KEY = "crt6d-stream-mode"  # call metadata: a stream's mode (default: the server's stream_mode)
 STREAM_MODES = ("in_order", "latest")
+RETRY_PUSHBACK_KEY = "grpc-retry-pushback-ms"  # trailing metadata: wait this long before retrying (gRFC A6)
 SERVICE_NAME = pose_service_pb2.DESCRIPTOR.services_by_name["PoseEstimator"].full_name  # crt6d.v1.PoseEstimator
 
 
@@ -75,6 +79,12 @@ def request_from_proto(msg: pose_pb2.EstimateRequest, time_remaining: float | No
         trace=o.trace,
         trace_keypoints=o.trace_keypoints,
         deadline_ms=float(o.deadline_ms) if o.HasField("deadline_ms") else None,
+        until=o.until or None,
+        min_update_deg=o.min_update_deg if o.HasField("min_update_deg") else None,
+        min_update_mm=o.min_update_mm if o.HasField("min_update_mm") else None,
+        min_confidence=o.min_confidence if o.HasField("min_confidence") else None,
+        track=o.track,
+        track_min_confidence=o.track_min_confidence if o.HasField("track_min_confidence") else None,
     )
     return EstimateRequest(
         image=image, camera=camera, detections=detections, options=options,
@@ -95,11 +105,23 @@ def result_to_proto(result: EstimateResult) -> pose_pb2.EstimateResponse:
     )
     for p in result.poses:
         pose = out.poses.add(
-            obj_id=p.obj_id, bbox=p.bbox, r=p.R, t=p.t, score=p.score, iterations_run=p.iterations_run
+            obj_id=p.obj_id, bbox=p.bbox, r=p.R, t=p.t, score=p.score, iterations_run=p.iterations_run,
+            warnings=p.warnings or (), stop_reason=p.stop_reason, detection=p.detection,
         )
+        if p.confidence is not None:
+            pose.confidence = p.confidence
+        if p.track_id is not None:
+            pose.track_id = p.track_id
         for step in p.trace or ():
             kp = [v for xy in step.keypoints for v in xy] if step.keypoints is not None else []
-            pose.trace.add(iteration=step.iteration, r=step.R, t=step.t, keypoints=kp)
+            ts = pose.trace.add(iteration=step.iteration, r=step.R, t=step.t, keypoints=kp)
+            if step.confidence is not None:
+                ts.confidence = step.confidence
+    for rj in result.rejected:
+        out.rejected.add(detection=rj.detection, obj_id=rj.obj_id, bbox=rj.bbox, confidence=rj.confidence,
+                         reason=rj.reason)
+    for lt in result.lost_tracks or ():
+        out.lost_tracks.add(track_id=lt.track_id, obj_id=lt.obj_id, reason=lt.reason)
     return out
 
 
@@ -123,7 +145,11 @@ def _trailing_metadata(exc: ServiceError, request_id: str = "") -> tuple[tuple[s
     if exc.field:
         md.append(("crt6d-field", exc.field))
     if isinstance(exc, QueueFull):
-        md.append(("retry-after", str(max(1, math.ceil(exc.retry_after_s)))))
+        seconds = max(1, math.ceil(exc.retry_after_s))
+        md.append(("retry-after", str(seconds)))
+        md.append((RETRY_PUSHBACK_KEY, str(seconds * 1000)))  # read by grpc's own retry policy (gRFC A6)
+    elif mapping_for(exc).grpc_code == grpc.StatusCode.RESOURCE_EXHAUSTED:
+        md.append((RETRY_PUSHBACK_KEY, "-1"))  # too large: the same call fails again, a retry policy must not retry
     return tuple(md)
 
 
@@ -138,12 +164,17 @@ class PoseEstimatorServicer(pose_service_pb2_grpc.PoseEstimatorServicer):
         result = await self.service.estimate(req, "grpc")  # errors: GuardInterceptor
         return result_to_proto(result)
 
-    async def _frame(self, msg: pose_pb2.EstimateRequest, context) -> pose_pb2.StreamEstimateResponse:
+    async def _frame(self, msg: pose_pb2.EstimateRequest, context, track=None) -> pose_pb2.StreamEstimateResponse:
+        """One frame; ``track``: (TrackSet, FrameTurn) of a tracking frame (the turn passes on however the
+        frame ends)."""
         rid = f"{_call_id(context)}-{msg.frame_id}"
         try:
             req = request_from_proto(msg, context.time_remaining())
             req.call_id = rid
-            result = await self.service.estimate(req, "grpc_stream")
+            if track is None:
+                result = await self.service.estimate(req, "grpc_stream")
+            else:
+                result = await self.service.estimate(req, "grpc_stream", track=track)
             return pose_pb2.StreamEstimateResponse(
                 frame_id=msg.frame_id, request_id=msg.request_id, response=result_to_proto(result)
             )
@@ -153,6 +184,9 @@ class PoseEstimatorServicer(pose_service_pb2_grpc.PoseEstimatorServicer):
             return pose_pb2.StreamEstimateResponse(
                 frame_id=msg.frame_id, request_id=msg.request_id, error=error_to_proto(exc, rid)
             )
+        finally:
+            if track is not None:
+                track[1].release()
 
     def _stream_mode(self, context) -> str:
         mode = self.service.config.stream_mode
@@ -170,7 +204,8 @@ class PoseEstimatorServicer(pose_service_pb2_grpc.PoseEstimatorServicer):
         answered but not yet written); only frames not yet written are referenced, so memory does not grow
         with the length of the stream. Mode ``in_order`` answers every frame in frame order; ``latest``
         (live cameras) keeps, while the window is full, only the newest waiting frame, answers it and
-        reports the frames it replaced in ``dropped_frame_ids``."""
+        reports the frames it replaced in ``dropped_frame_ids``. Frames with ``options.track`` share the
+        stream's tracks (``service/tracking.py``), which end with the stream."""
         window = self.service.config.stream_max_inflight
         latest = self._stream_mode(context) == "latest"
         slots = asyncio.Semaphore(window)
@@ -180,9 +215,15 @@ class PoseEstimatorServicer(pose_service_pb2_grpc.PoseEstimatorServicer):
         wake = asyncio.Event()  # latest mode: a frame waits
         taken = asyncio.Event()  # latest mode: the waiting frame was started
         state = {"done": False}
+        tracks: list[TrackSet] = []  # the stream's tracks, made by its first tracking frame
 
         def launch(msg, dropped) -> None:
-            order.append((asyncio.ensure_future(self._frame(msg, context)), dropped))
+            track = None
+            if msg.options.track:  # turns are taken here, in frame order
+                if not tracks:
+                    tracks.append(TrackSet.for_service(self.service))
+                track = (tracks[0], tracks[0].turn())
+            order.append((asyncio.ensure_future(self._frame(msg, context, track)), dropped))
             ready.set()
 
         async def read_in_order() -> None:
@@ -248,6 +289,8 @@ class PoseEstimatorServicer(pose_service_pb2_grpc.PoseEstimatorServicer):
             for task, _ in order:
                 task.cancel()
             order.clear()
+            for t in tracks:
+                t.close()
 
     async def ListObjects(self, request, context):
         out = pose_pb2.ListObjectsResponse(model=model_info_to_proto(self.service.model_info))
@@ -318,6 +361,7 @@ class GuardInterceptor(grpc.aio.ServerInterceptor):
         def streaming(inner):
             async def call(request_or_iterator, context):
                 rid = await enter(context)
+                result = None
                 try:
                     if hasattr(request_or_iterator, "__aiter__"):
                         request_or_iterator = _checked_stream(request_or_iterator)
@@ -329,10 +373,14 @@ class GuardInterceptor(grpc.aio.ServerInterceptor):
                             yield item
                     else:  # a coroutine (stream-unary)
                         yield await result
+                except GeneratorExit:  # the call ended (a client cancel): nothing to send
+                    raise
                 except BaseException as exc:  # noqa: BLE001 - re-raised or mapped
                     await fail(context, exc, rid)
                 finally:
                     _CALL_IDS.pop(id(context), None)
+                    if hasattr(result, "aclose"):  # the handler's own cleanup runs now, not when collected
+                        await result.aclose()
 
             return call
 
@@ -425,6 +473,31 @@ def server_credentials(config) -> grpc.ServerCredentials | None:
     )
 
 
+def _ms(seconds: float | None) -> int:
+    """A duration setting as grpc core's milliseconds; None (no limit) = INT_MAX, grpc's own "infinite"."""
+    return 2**31 - 1 if seconds is None else max(1, min(2**31 - 1, int(round(seconds * 1000))))
+
+
+def server_options(cfg) -> list[tuple[str, int]]:
+    """grpc core channel arguments of the server: message sizes, and the connection limits that keep slow
+    or idle clients from holding connections (a connection that does not send the HTTP/2 preface within
+    the handshake timeout is closed; one without calls is closed after the idle time; one past its age takes
+    no new calls; keepalive pings drop dead peers; connections beyond the cap are closed when accepted)."""
+    return [
+        ("grpc.max_receive_message_length", cfg.grpc_max_receive_bytes),
+        ("grpc.max_send_message_length", cfg.grpc_max_message_bytes),
+        ("grpc.max_metadata_size", 16 * 1024),
+        ("grpc.server_handshake_timeout_ms", _ms(cfg.grpc_handshake_timeout_s)),
+        ("grpc.max_connection_idle_ms", _ms(cfg.grpc_max_connection_idle_s)),
+        ("grpc.max_connection_age_ms", _ms(cfg.grpc_max_connection_age_s)),
+        ("grpc.max_connection_age_grace_ms", _ms(cfg.grpc_max_connection_age_grace_s)),
+        ("grpc.keepalive_time_ms", _ms(cfg.grpc_keepalive_time_s)),
+        ("grpc.keepalive_timeout_ms", _ms(cfg.grpc_keepalive_timeout_s)),
+        ("grpc.max_allowed_incoming_connections", cfg.grpc_max_connections),
+        ("grpc.max_concurrent_streams", cfg.grpc_max_streams_per_connection),
+    ]
+
+
 def build_grpc_server(
     service: PoseService, *, host: str = "0.0.0.0", port: int = 50051, auth: TokenAuth | None = None
 ) -> GrpcServer:
@@ -434,12 +507,7 @@ def build_grpc_server(
     if auth is None:
         auth = TokenAuth.from_config(cfg)
     server = grpc.aio.server(
-        interceptors=[GuardInterceptor(auth)],
-        options=[
-            ("grpc.max_receive_message_length", cfg.grpc_max_receive_bytes),
-            ("grpc.max_send_message_length", cfg.grpc_max_message_bytes),
-            ("grpc.max_metadata_size", 16 * 1024),
-        ],
+        interceptors=[GuardInterceptor(auth)], options=server_options(cfg),
         maximum_concurrent_rpcs=cfg.grpc_max_concurrent_rpcs,
     )
     pose_service_pb2_grpc.add_PoseEstimatorServicer_to_server(PoseEstimatorServicer(service), server)

@@ -10,6 +10,9 @@ UNAVAILABLE), in-flight requests finish, then both servers stop; the whole shutd
 Security: ``--tls-cert/--tls-key`` put TLS on both ports (``--tls-client-ca``: mutual TLS, clients need
 a certificate from that CA); ``--auth-token-file`` requires ``Authorization: Bearer <token>`` (gRPC:
 ``authorization`` metadata) on every call but the probes (see :mod:`crt6d.service.security`).
+Slow clients: REST read timeouts (headers, body rate) and a connection cap
+(:mod:`crt6d.service.http_protocol`); gRPC handshake / idle / age limits and a connection cap
+(:func:`crt6d.service.grpc_server.server_options`).
 OpenCV's own pixel limit (``OPENCV_IO_MAX_IMAGE_PIXELS``) is set to ``--max-image-pixels`` before cv2
 loads, unless the environment already sets it.
 """
@@ -96,6 +99,7 @@ class Runner:
         from crt6d.service.core import PoseService
         from crt6d.service.engine import load_engine
         from crt6d.service.grpc_server import build_grpc_server
+        from crt6d.service.http_protocol import uvicorn_limits
         from crt6d.service.model_thread import ModelThread, resolve_workers, set_torch_threads
         from crt6d.service.rest import create_app
         from crt6d.service.security import TokenAuth
@@ -133,7 +137,8 @@ class Runner:
         self._uvicorn = _Server(
             uvicorn.Config(
                 create_app(self.service, auth=auth), host=cfg.host, port=cfg.http_port, lifespan="off",
-                log_level="warning", access_log=False, timeout_graceful_shutdown=max(cfg.grace_s, 0.1), **tls,
+                log_level="warning", access_log=False, timeout_graceful_shutdown=max(cfg.grace_s, 0.1),
+                **uvicorn_limits(cfg), **tls,
             )
         )
         self._http_task = asyncio.ensure_future(self._uvicorn.serve())

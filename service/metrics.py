@@ -70,6 +70,10 @@ class ServiceMetrics:
             "crt6d_rejected_requests", "Requests rejected without a result, by reason.", ("reason",), registry=r
         )
         self.model_info = Info("crt6d_model", "The served model.", registry=r)
+        self.tracks = Gauge("crt6d_tracks", "Live object tracks of gRPC streams (options.track).", registry=r)
+        self.tracks_lost = Counter(
+            "crt6d_tracks_lost", "Tracks that ended before their stream, by reason.", ("reason",), registry=r
+        )
         for stage in STAGES:  # export every stage from the start (absent series confuse dashboards)
             self.stage_duration.labels(stage=stage)
 

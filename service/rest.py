@@ -5,7 +5,8 @@
 same JSON without ``image``. Errors come from the one table in :mod:`crt6d.service.errors`; the body is
 ``{"error": {code, http_status, reason, message, field[, retry_after_s]}}`` and 429 adds ``Retry-After``.
 Shape checks (lengths, finiteness, ranges) are left to the core so REST and gRPC report them alike;
-pydantic only checks JSON types here.
+pydantic only checks JSON types here (strictly). The OpenAPI document states those limits too
+(:func:`request_limits`), and every status a path can answer.
 """
 
 from __future__ import annotations
@@ -18,16 +19,18 @@ import logging
 import math
 import re
 import time
-from typing import Any
+from typing import Annotated, Any, Literal
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, Response
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
+from starlette.routing import Match
 
-from crt6d.service.core import PoseService
+from crt6d.service.core import DEFAULT_MIN_UPDATE_DEG, DEFAULT_MIN_UPDATE_MM, K_BOUNDS, LIMITS, PoseService
 from crt6d.service.errors import (
     ImageDecodeError,
     InvalidArgument,
@@ -43,6 +46,7 @@ from crt6d.service.errors import (
     mapping_for,
     new_request_id,
 )
+from crt6d.service.images import FORMAT_NAMES
 from crt6d.service.schemas import (
     CameraInput,
     DetectionInput,
@@ -61,7 +65,16 @@ TRANSPORT = "rest"
 
 # ------------------------------------------------------------------------------------------ wire models
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # strict: JSON types as the OpenAPI document states them ("1" is no number, 1 no boolean)
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
+def _integral(value: Any) -> Any:
+    """A float with no fraction is a JSON Schema integer too (``1.0``)."""
+    return int(value) if isinstance(value, float) and value.is_integer() else value
+
+
+Int = Annotated[int, BeforeValidator(_integral)]
 
 
 class CameraModel(_Model):
@@ -80,17 +93,28 @@ class PoseModel(_Model):
 
 
 class DetectionModel(_Model):
-    obj_id: int
+    obj_id: Int
     bbox: list[float] = Field(..., description="[x, y, w, h] full-image px")
     score: float | None = Field(None, description="detector score, echoed (default 1)")
     initial_pose: PoseModel | None = Field(None, description="refine-only: iteration 0 is this pose")
 
 
 class OptionsModel(_Model):
-    iterations: int | None = Field(None, description="refinement iterations, 0..n_refiners (default all)")
+    iterations: Int | None = Field(None, description="refinement iterations, 0..n_refiners (default all)")
     trace: bool = Field(False, description="return every iteration's pose")
     trace_keypoints: bool = Field(False, description="with trace: projected keypoints per iteration")
     deadline_ms: float | None = Field(None, description="drop the request when not done in time (504)")
+    until: Literal["all", "converged", "deadline"] | None = Field(
+        None, description="when a crop stops refining: all (default: every iteration), converged (the last update "
+        "moved it less than min_update_deg and min_update_mm) or deadline (as many iterations as fit the deadline)")
+    min_update_deg: float | None = Field(None, ge=0, description=f"with until=converged, degrees (default "
+                                         f"{DEFAULT_MIN_UPDATE_DEG:g})")
+    min_update_mm: float | None = Field(None, ge=0, description=f"with until=converged, mm (default "
+                                        f"{DEFAULT_MIN_UPDATE_MM:g})")
+    min_confidence: float | None = Field(None, ge=0, le=1, description="poses with a lower confidence are listed "
+                                         "in rejected instead of poses (needs model.confidence)")
+    track: bool = Field(False, description="tracking is for gRPC StreamEstimate streams only (docs/tracking.md): "
+                        "REST has no stream, so true is refused with 400 naming options.track")
 
 
 class EstimateMeta(_Model):
@@ -100,7 +124,7 @@ class EstimateMeta(_Model):
     detections: list[DetectionModel] = Field(default_factory=list)
     options: OptionsModel = Field(default_factory=OptionsModel)
     request_id: str = ""
-    frame_id: int = 0
+    frame_id: Int = 0
 
 
 class EstimateBody(EstimateMeta):
@@ -112,6 +136,8 @@ class TraceStepModel(_Model):
     R: list[float]
     t: list[float]
     keypoints: list[list[float]] | None = None
+    confidence: float | None = Field(None, description="this iteration's confidence (absent without a "
+                                     "verification head)")
 
 
 class PoseResultModel(_Model):
@@ -122,6 +148,22 @@ class PoseResultModel(_Model):
     score: float
     iterations_run: int
     trace: list[TraceStepModel] | None = None
+    warnings: list[str] | None = Field(None, description="present when the input was corrected, e.g. an initial R "
+                                       "projected onto the nearest rotation")
+    confidence: float | None = Field(None, ge=0, le=1, description="estimated probability that the pose is within "
+                                     "0.1 x diameter ADD(-S) of the truth; absent when model.confidence is false "
+                                     "(score stays the detector's score)")
+    stop_reason: Literal["max_iterations", "converged", "deadline"] = Field(
+        "max_iterations", description="why refinement stopped after iterations_run iterations")
+    detection: int = Field(0, description="index of the detection in the request")
+
+
+class RejectedPoseModel(_Model):
+    detection: int = Field(..., description="index of the detection in the request")
+    obj_id: int
+    bbox: list[float]
+    confidence: float
+    reason: str
 
 
 class TimingModel(_Model):
@@ -141,6 +183,7 @@ class ModelInfoModel(_Model):
     device: str
     precision: str
     random_weights: bool
+    confidence: bool = Field(False, description="poses carry a confidence (the checkpoint has a verification head)")
 
 
 class EstimateResponseModel(_Model):
@@ -149,6 +192,8 @@ class EstimateResponseModel(_Model):
     model: ModelInfoModel
     request_id: str = ""
     frame_id: int = 0
+    rejected: list[RejectedPoseModel] = Field(default_factory=list,
+                                              description="poses left out for options.min_confidence, with why")
 
 
 class ErrorDetail(_Model):
@@ -163,6 +208,159 @@ class ErrorDetail(_Model):
 
 class ErrorModel(_Model):
     error: ErrorDetail
+
+
+class ObjectInfoModel(_Model):
+    obj_id: int
+    name: str
+    diameter: float = Field(..., description="mm")
+    bbox_min: list[float] = Field(..., description="model-space box corner, mm")
+    bbox_size: list[float] = Field(..., description="model-space box size, mm")
+    n_keypoints: int
+    n_symmetries: int
+
+
+class ObjectsResponseModel(_Model):
+    objects: list[ObjectInfoModel]
+    model: ModelInfoModel
+
+
+class StatusModel(_Model):
+    status: str = Field(..., description="ok (healthz); ready, loading or draining (readyz)")
+
+
+# ----------------------------------------------------------------------------- the documented limits
+def _number(lo: float, hi: float, **extra: Any) -> dict:
+    return {"type": "number", "minimum": lo, "maximum": hi, **extra}
+
+
+def request_limits(service: PoseService) -> dict[str, dict]:
+    """JSON Schema keywords of the limits the core enforces (:data:`crt6d.service.core.LIMITS`,
+    :data:`~crt6d.service.core.K_BOUNDS`, the config and the model), per request component of the OpenAPI
+    document: a body that breaks one of them is refused (400, 404 for an unknown obj_id, 413 past
+    ``maxItems`` / ``maxLength``). What no schema can say stays a rule checked at run time: the image
+    decodes (PNG, JPEG, WebP, BMP, TIFF within the pixel limit), each bbox overlaps it, an initial R is a
+    rotation (to ``rotation_tolerance``)."""
+    cfg = service.config
+    px, (f_lo, f_hi) = LIMITS["pixel_coord"], LIMITS["focal"]
+    mm, r_max = LIMITS["translation"], 1.0 + cfg.rotation_tolerance  # |R_ij| <= sqrt(1 + tolerance) < r_max
+    side = LIMITS["min_bbox_side"]
+    pixel = _number(-px, px)
+    detections = {"maxItems": cfg.max_detections, "description": f"at most {cfg.max_detections} (413 beyond)"}
+    common = {
+        "detections": detections,
+        "request_id": {"maxLength": LIMITS["request_id_chars"], "description": "echoed in the response"},
+        "frame_id": {"minimum": 0, "maximum": LIMITS["frame_id"], "description": "echoed in the response"},
+    }
+    b64_max = 4 * -(-cfg.max_image_bytes // 3)
+    options: dict[str, Any] = {
+        "iterations": {"anyOf": [{"type": "integer", "minimum": 0, "maximum": service.max_iterations},
+                                 {"type": "null"}]},
+        "deadline_ms": {"anyOf": [{"type": "number", "exclusiveMinimum": 0, "maximum": cfg.max_deadline_ms},
+                                  {"type": "null"}]},
+    }
+    if "min_confidence" in OptionsModel.model_fields and not getattr(service.model_info, "confidence", False):
+        options["min_confidence"] = {"anyOf": None, "type": "null",
+                                     "description": "null: this model's poses have no confidence (model.confidence)"}
+    if "track" in OptionsModel.model_fields:  # tracking is for gRPC streams: REST refuses true
+        options["track"] = {"enum": [False]}
+    return {
+        "EstimateBody": {
+            "properties": {
+                **common,
+                "image": {
+                    "minLength": 4, "maxLength": b64_max, "contentEncoding": "base64",
+                    "description": f"the encoded image file ({FORMAT_NAMES}, at most {cfg.max_image_bytes} bytes "
+                    f"and {cfg.max_image_pixels} pixels), base64",
+                },
+            }
+        },
+        "EstimateMeta": {"properties": common},
+        "CameraModel": {
+            # each branch of oneOf bounds every item of K: pydantic's "items" would only add a rule no K can break
+            "properties": {"K": {"anyOf": [{"type": "array"}, {"type": "null"}]}},
+            "oneOf": [
+                {
+                    "title": "K",
+                    "required": ["K"],
+                    "properties": {
+                        "K": {
+                            "type": "array", "minItems": 9, "maxItems": 9,
+                            "prefixItems": [_number(lo, hi) for lo, hi in K_BOUNDS],
+                        }
+                    },
+                },
+                {
+                    "title": "fx, fy, cx, cy",
+                    "required": ["fx", "fy", "cx", "cy"],
+                    "properties": {
+                        "fx": _number(f_lo, f_hi, description="px"), "fy": _number(f_lo, f_hi, description="px"),
+                        "cx": {**pixel, "description": "px"}, "cy": {**pixel, "description": "px"},
+                        "K": {"anyOf": [{"type": "null"}, {"type": "array", "maxItems": 0}]},
+                    },
+                },
+            ]
+        },
+        "DetectionModel": {
+            "properties": {
+                "obj_id": {"enum": [int(o) for o in service.engine.objects.obj_ids],
+                           "description": "one of GET /v1/objects (404 for another)"},
+                "bbox": {
+                    "minItems": 4, "maxItems": 4, "items": None,
+                    "prefixItems": [pixel, pixel, _number(side, px), _number(side, px)],
+                    "description": "[x, y, w, h] full-image px; must overlap the image",
+                },
+            }
+        },
+        "PoseModel": {
+            "properties": {
+                "R": {
+                    "minItems": 9, "maxItems": 9, "items": _number(-r_max, r_max),
+                    "description": "rotation model->camera, 9 numbers row-major; max |R^T R - I| <= "
+                    f"{cfg.rotation_tolerance:g}, det > 0",
+                },
+                "t": {
+                    "minItems": 3, "maxItems": 3, "items": None,
+                    "prefixItems": [_number(-mm, mm), _number(-mm, mm), _number(LIMITS["min_depth"], mm)],
+                    "description": "translation in mm (within 1 km), tz >= 1 mm",
+                },
+            }
+        },
+        "OptionsModel": {"properties": options},
+    }
+
+
+def _nullable_types(node: Any) -> None:
+    """``anyOf: [{type: T, ...}, {type: null}]`` (pydantic's ``T | None``) -> ``type: [T, null]``, in place: the
+    same values, in the form whose mutations keep meaning (changing the null branch of the anyOf to a type the
+    other branch admits would admit nothing new, yet a fuzzer would count the change a violation)."""
+    if isinstance(node, list):
+        for item in node:
+            _nullable_types(item)
+        return
+    if not isinstance(node, dict):
+        return
+    branches = node.get("anyOf")
+    if isinstance(branches, list) and len(branches) == 2 and {"type": "null"} in branches:
+        other = branches[1] if branches[0] == {"type": "null"} else branches[0]
+        if isinstance(other.get("type"), str) and "$ref" not in other and "const" not in other:
+            del node["anyOf"]
+            node.update(other, type=[other["type"], "null"])
+            if "enum" in other:
+                node["enum"] = [*other["enum"], None]
+    for value in node.values():
+        _nullable_types(value)
+
+
+def _merge(schema: dict, extra: dict) -> None:
+    """``extra`` into ``schema`` (nested dicts merged, None removes the key, anything else replaced)."""
+    for key, value in extra.items():
+        if value is None:
+            schema.pop(key, None)
+        elif isinstance(value, dict) and isinstance(schema.get(key), dict):
+            _merge(schema[key], value)
+        else:
+            schema[key] = value
 
 
 # ------------------------------------------------------------------------------------------- converters
@@ -197,6 +395,9 @@ def to_request(meta: EstimateMeta, image: ImageInput) -> EstimateRequest:
         options=EstimateOptions(
             iterations=meta.options.iterations, trace=meta.options.trace,
             trace_keypoints=meta.options.trace_keypoints, deadline_ms=meta.options.deadline_ms,
+            until=meta.options.until, min_update_deg=meta.options.min_update_deg,
+            min_update_mm=meta.options.min_update_mm, min_confidence=meta.options.min_confidence,
+            track=meta.options.track,
         ),
         request_id=meta.request_id,
         frame_id=meta.frame_id,
@@ -295,10 +496,13 @@ async def _read_multipart(request: Request, content_type: str) -> tuple[bytes, b
 
     def on_headers_finished() -> None:
         name = _disposition_name(state["headers"].get(b"content-disposition", b""))
-        if name in ("image", "request") and name not in parts:
-            parts[name] = bytearray()
-            state["buf"] = parts[name]
-            state["name"] = name
+        if name not in ("image", "request"):  # as the OpenAPI document says (additionalProperties: false)
+            raise InvalidArgument(f"unexpected multipart part {name!r}: only 'image' and 'request'", field="body")
+        if name in parts:
+            raise InvalidArgument(f"more than one multipart part {name!r}", field=name)
+        parts[name] = bytearray()
+        state["buf"] = parts[name]
+        state["name"] = name
 
     def on_part_data(data: bytes, start: int, end: int) -> None:
         buf = state["buf"]
@@ -446,6 +650,9 @@ class GuardMiddleware:
                 self.active += 1
                 counted = True
             await self.app(scope, _limited(receive, limit), send_with_id)
+        except ClientDisconnect:  # gone mid-body, or closed as too slow (http_protocol): nobody to answer
+            if estimate:
+                self.service.metrics.observe_request(TRANSPORT, "CANCELLED", time.monotonic() - t0)
         except Exception as exc:
             err = as_service_error(exc, rid)
             if err is not exc:
@@ -498,11 +705,22 @@ def create_app(service: PoseService, *, auth: TokenAuth | None = None) -> FastAP
             err: ServiceError = RouteNotFound(f"no such path {request.url.path!r}", field="path")
         elif exc.status_code == 405:
             err = MethodNotAllowed(f"{request.method} is not allowed on {request.url.path!r}", field="method")
+            resp = error_response(err, _request_id(request))
+            resp.headers["Allow"] = ", ".join(_allowed_methods(request.scope))  # RFC 9110: a 405 lists them
+            return resp
         elif exc.status_code < 500:
             err = InvalidArgument(str(exc.detail), field="")
         else:
             err = as_service_error(exc, _request_id(request))
         return error_response(err, _request_id(request))
+
+    def _allowed_methods(scope) -> list[str]:
+        """The methods of every route whose path matches ``scope`` (GET routes answer HEAD too)."""
+        methods: set[str] = set()
+        for route in app.router.routes:
+            if getattr(route, "methods", None) and route.matches(scope)[0] != Match.NONE:
+                methods |= route.methods
+        return sorted(methods)
 
     async def on_validation_error(request: Request, exc: RequestValidationError) -> Response:
         errs = exc.errors()
@@ -513,14 +731,33 @@ def create_app(service: PoseService, *, auth: TokenAuth | None = None) -> FastAP
     app.add_exception_handler(ServiceError, on_service_error)
     app.add_exception_handler(StarletteHTTPException, on_http_error)
     app.add_exception_handler(RequestValidationError, on_validation_error)
-    codes = (400, 404, 413, 415, 422, 429, 500, 503, 504) + ((401,) if auth is not None else ())
-    error_responses = {s: {"model": ErrorModel} for s in codes}
-    common_errors = {s: {"model": ErrorModel} for s in (500,) + ((401,) if auth is not None else ())}
+    cfg = service.config
+
+    plain = {"text/plain": {"schema": {"type": "string"}}}
+
+    def errors(path: str, *codes: int) -> dict:
+        """The error responses of ``path``: ``codes``, those :class:`GuardMiddleware` gives on every path
+        (400 for a malformed Content-Length, 413 for a body over the limit, 500), 401 where a token is
+        needed, and the plain-text ones of the connection limits on every path (408 for a slow client, 503
+        past ``http_max_connections``; docs/architecture.md#slow-clients-and-connection-limits)."""
+        token = auth is not None and not rest_path_is_open(path, service.config)
+        statuses = {400, 413, 500, *codes} | ({401} if token else set())
+        out: dict[int, dict] = {s: {"model": ErrorModel} for s in sorted(statuses)}
+        out[408] = {"description": "Request Timeout (the connection closes)", "content": plain}
+        out.setdefault(503, {"description": "Service Unavailable"})["content"] = dict(plain)
+        if 401 in out:
+            out[401]["headers"] = {"WWW-Authenticate": {"required": True, "schema": {"type": "string"},
+                                                        "description": 'Bearer realm="crt6d"'}}
+        if 429 in out:
+            seconds = {"type": "string", "pattern": "^[0-9]+$"}
+            out[429]["headers"] = {"Retry-After": {"required": True, "schema": seconds,
+                                                   "description": "seconds to wait before retrying"}}
+        return out
 
     @app.post(
         "/v1/estimate",
         summary="Estimate the 6D pose of every detection in one image",
-        responses={200: {"model": EstimateResponseModel}, **error_responses},
+        responses={200: {"model": EstimateResponseModel}, **errors("/v1/estimate", 404, 415, 422, 429, 503, 504)},
         openapi_extra={
             "requestBody": {
                 "required": True,
@@ -530,8 +767,13 @@ def create_app(service: PoseService, *, auth: TokenAuth | None = None) -> FastAP
                         "schema": {
                             "type": "object",
                             "required": ["image", "request"],
+                            "additionalProperties": False,
                             "properties": {
-                                "image": {"type": "string", "format": "binary", "description": "image file"},
+                                "image": {
+                                    "type": "string", "format": "binary",
+                                    "description": f"the image file ({FORMAT_NAMES}, at most {cfg.max_image_bytes} "
+                                    f"bytes and {cfg.max_image_pixels} pixels)",
+                                },
                                 "request": {"$ref": "#/components/schemas/EstimateMeta"},
                             },
                         },
@@ -573,25 +815,33 @@ def create_app(service: PoseService, *, auth: TokenAuth | None = None) -> FastAP
             return error_response(exc, rid)
         return SafeJSONResponse(result_to_json(result))
 
-    @app.get("/v1/objects", summary="Objects the model knows", responses=common_errors)
+    @app.get("/v1/objects", summary="Objects the model knows",
+             responses={200: {"model": ObjectsResponseModel}, **errors("/v1/objects")})  # fmt: skip
     async def objects() -> dict:
         return {
             "objects": [dataclasses.asdict(o) for o in service.list_objects()],
             "model": dataclasses.asdict(service.model_info),
         }
 
-    @app.get("/healthz", summary="Liveness")
+    @app.get("/healthz", summary="Liveness", responses={200: {"model": StatusModel}, **errors("/healthz")})
     async def healthz() -> dict:
         return {"status": "ok"}
 
-    @app.get("/readyz", summary="Readiness: model loaded and warmed up, not draining")
+    not_ready = {"model": StatusModel, "description": "loading or draining", "content": dict(plain)}
+
+    @app.get("/readyz", summary="Readiness: model loaded and warmed up, not draining",
+             responses={**errors("/readyz"), 200: {"model": StatusModel}, 503: not_ready})  # fmt: skip
     async def readyz() -> Response:
         if service.ready:
             return JSONResponse({"status": "ready"})
         status = "draining" if service.draining else "loading"
         return JSONResponse({"status": status}, status_code=503)
 
-    @app.get("/metrics", summary="Prometheus metrics", responses=common_errors if service.config.metrics_auth else {})
+    metrics_type = service.metrics.content_type.replace("; charset=utf-8", "")  # the Prometheus text format
+    metrics_doc = {"description": "Prometheus text format", "content": {metrics_type: {"schema": {"type": "string"}}}}
+
+    @app.get("/metrics", summary="Prometheus metrics", response_class=Response,
+             responses={200: metrics_doc, **errors("/metrics")})  # fmt: skip
     async def metrics() -> Response:
         return Response(service.metrics.render(), media_type=service.metrics.content_type)
 
@@ -603,6 +853,15 @@ def create_app(service: PoseService, *, auth: TokenAuth | None = None) -> FastAP
                 js = model.model_json_schema(ref_template="#/components/schemas/{model}")
                 comps.update(js.pop("$defs", {}))
                 comps[model.__name__] = js
+            for name, extra in request_limits(service).items():
+                _merge(comps[name], extra)
+            _nullable_types(comps)
+            if auth is not None:
+                schema["components"]["securitySchemes"] = {"bearer": {"type": "http", "scheme": "bearer"}}
+                for path, ops in schema["paths"].items():
+                    if not rest_path_is_open(path, service.config):
+                        for op in ops.values():
+                            op["security"] = [{"bearer": []}]
             app.openapi_schema = schema
         return app.openapi_schema
 

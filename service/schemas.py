@@ -59,6 +59,12 @@ class EstimateOptions:
     trace: bool = False
     trace_keypoints: bool = False
     deadline_ms: float | None = None
+    until: str | None = None  # when a crop stops refining: all (default) | converged | deadline
+    min_update_deg: float | None = None  # with until=converged (default: the core's)
+    min_update_mm: float | None = None
+    min_confidence: float | None = None  # poses below it are listed as rejected instead
+    track: bool = False  # gRPC streams: the frame takes part in its stream's tracking (service/tracking.py)
+    track_min_confidence: float | None = None  # tracking: a track whose confidence falls below it ends
 
 
 @dataclass
@@ -80,6 +86,7 @@ class TraceStep:
     R: list[float]
     t: list[float]
     keypoints: list[list[float]] | None = None  # K x 2, full-image px
+    confidence: float | None = None  # this pose's confidence; None when the model has no verification head
 
 
 @dataclass
@@ -91,6 +98,32 @@ class PoseResult:
     score: float
     iterations_run: int
     trace: list[TraceStep] | None = None
+    warnings: list[str] | None = None  # e.g. the initial R was projected onto a rotation; None = none
+    #: estimated probability that the pose is within 0.1 d ADD(-S) of the truth; None without a head
+    confidence: float | None = None
+    stop_reason: str = "max_iterations"  # max_iterations | converged | deadline
+    detection: int = 0  # index of the detection in the request
+    track_id: int | None = None  # tracking frames: the pose's track (> 0); None = not tracked
+
+
+@dataclass
+class RejectedPose:
+    """A pose left out of ``poses`` (``options.min_confidence``), with why."""
+
+    detection: int
+    obj_id: int
+    bbox: list[float]
+    confidence: float
+    reason: str
+
+
+@dataclass
+class LostTrack:
+    """A track that ended with this frame (tracking, ``service/tracking.py``), with why."""
+
+    track_id: int
+    obj_id: int
+    reason: str  # low_confidence | left_image | implausible | superseded | duplicate | evicted
 
 
 @dataclass
@@ -112,6 +145,7 @@ class ModelInfo:
     device: str
     precision: str
     random_weights: bool
+    confidence: bool = False  # poses carry a confidence (the checkpoint has a verification head)
 
 
 @dataclass
@@ -121,6 +155,8 @@ class EstimateResult:
     model: ModelInfo
     request_id: str = ""
     frame_id: int = 0
+    rejected: list[RejectedPose] = field(default_factory=list)  # below options.min_confidence
+    lost_tracks: list[LostTrack] | None = None  # tracking frames: the tracks that ended with this frame
 
 
 @dataclass(frozen=True)
@@ -148,6 +184,11 @@ class CropJob:
     init_t: np.ndarray | None = None  # [3] mm
     keypoints: bool = False  # return projected keypoints
     deadline: float | None = None  # time.monotonic() after which the crop is dropped
+    bbox: np.ndarray | None = None  # [4] the detection box (x, y, w, h), for the confidence
+    until: str = "all"  # anytime refinement (crt6d.model.inference): all | converged | deadline
+    min_update_deg: float = 0.0
+    min_update_mm: float = 0.0
+    refine_deadline: float | None = None  # time.monotonic() by which a ``deadline`` crop's refinement ends
     enqueued_at: float = 0.0
     future: asyncio.Future | None = None
     loop: asyncio.AbstractEventLoop | None = None
@@ -162,5 +203,8 @@ class CropResult:
     t: np.ndarray  # [T,3] mm
     kp2d: np.ndarray | None  # [T,K,2] full-image px, only when asked
     queue_s: float
-    compute_s: float  # wall time of the whole batch this crop ran in
+    compute_s: float  # wall time of the batch this crop ran in (until it left it)
     batch_size: int
+    confidence: np.ndarray | None = None  # [T], with a verification head
+    iterations_run: int | None = None  # None: T - 1
+    stop_reason: str = "max_iterations"

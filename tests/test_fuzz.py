@@ -1,5 +1,6 @@
-"""Fixed-seed subset of ``scripts/fuzz_service.py`` (schemathesis over REST, hypothesis over gRPC):
-no 5xx / INTERNAL / UNKNOWN, the server healthy afterwards and its RSS bounded."""
+"""Fixed-seed subset of ``scripts/fuzz_service.py`` (``schemathesis run --checks all`` over REST, hypothesis
+over gRPC), through its ``--server`` path against a server it starts: no schemathesis failure, no 5xx /
+INTERNAL / UNKNOWN, the server healthy afterwards, its RSS bounded and its exit on SIGTERM clean."""
 
 from __future__ import annotations
 
@@ -24,15 +25,22 @@ def _fuzz():
 
 def test_fuzz_both_transports_fixed_seed():
     fuzz = _fuzz()
-    with fuzz.ServerProcess(extra=["--max-image-bytes", "2000000", "--max-image-pixels", "4000000"]) as srv:
+    with fuzz.ServerProcess(extra=fuzz.SERVER_LIMITS) as srv:
         before = fuzz.rss_mb(srv.pid)
-        rest = fuzz.fuzz_rest(srv.url, 200, seed=1)
-        grpc_ = fuzz.fuzz_grpc(srv.target, 200, seed=1)
+        # 40 cases per REST operation (coverage phase included) and 150 gRPC calls: about a minute
+        ok, results = fuzz.run_fuzz(fuzz.RemoteServer(srv.url, srv.target), 40, 150, seed=7)
         after = fuzz.rss_mb(srv.pid)
-        assert srv.healthy()
-        fuzz.print_table([("REST", rest, 0, (before, after, after)), ("gRPC", grpc_, 0, (before, after, after))])
         assert srv.stop() == 0
-    assert rest["cases"] >= 150 and grpc_["cases"] >= 150
+    rest, grpc_ = results["rest"], results["grpc"]
+    assert rest["returncode"] == 0, rest["output"][-4000:]
+    assert rest["cases"] >= 80 and grpc_["cases"] >= 100
+    assert rest["status"][200] > 10  # schema-valid estimates reach the model
     assert fuzz.server_error_count(rest, grpc_) == (0, 0), rest["errors"][:5] + grpc_["errors"][:5]
-    assert not rest["errors"] and not grpc_["errors"]
+    assert not rest["errors"] and not grpc_["errors"] and ok
     assert after - before < 100.0
+
+
+def test_grpc_target_needs_server(capsys):
+    with pytest.raises(SystemExit) as info:
+        _fuzz().main(["--grpc", "127.0.0.1:1"])
+    assert info.value.code == 2 and "--grpc needs --server" in capsys.readouterr().err

@@ -22,7 +22,7 @@ torch = pytest.importorskip("torch")
 httpx = pytest.importorskip("httpx")
 grpc = pytest.importorskip("grpc")
 
-from test_service import DETS, PNG, GatedEngine, ServerThread, _config, body, to_proto  # noqa: E402
+from test_service import DETS, PNG, GatedEngine, ServerThread, _config, body, metric, to_proto  # noqa: E402
 
 from crt6d.proto.crt6d.v1 import pose_service_pb2_grpc  # noqa: E402
 from crt6d.service import core as core_mod  # noqa: E402
@@ -317,3 +317,60 @@ def test_early_retry_on_the_same_connection_waits_for_its_retry_after(gated3):
             assert out["r"].status_code == 200, out["r"].text
         assert len(third.result().poses) == 1
     th.join(30)
+
+
+# ------------------------------------------------------------------------------ gRPC's own retry policy
+SERVICE_CONFIG = _Path(__file__).resolve().parents[1] / "deploy" / "grpc-service-config.json"
+
+
+def _rejected(s, reason: str) -> float:
+    return metric(s.service.metrics.render().decode(), "crt6d_rejected_requests_total", reason=reason)
+
+
+def _retrying_channel(target: str):
+    """A plain grpcio channel with the shipped service config: grpc itself retries, not our client."""
+    return grpc.insecure_channel(target, options=[
+        ("grpc.service_config", SERVICE_CONFIG.read_text()), ("grpc.enable_retries", 1),
+        ("grpc.per_rpc_retry_buffer_size", 4 * 1024 * 1024),
+    ])
+
+
+def test_grpc_retry_policy_waits_for_the_pushback_then_succeeds(gated3):
+    """A full queue answers RESOURCE_EXHAUSTED with ``grpc-retry-pushback-ms`` (= ``retry-after``); a channel
+    with the shipped retryPolicy retries the call by itself no sooner than that, and the retry is served."""
+    s = gated3
+    th = _hold(s)  # 2 of 3 slots taken, the model held: a 2-crop request does not fit
+    with grpc.insecure_channel(s.target) as ch:  # without retries: read the pushback the server sends
+        with pytest.raises(grpc.RpcError) as info:
+            pose_service_pb2_grpc.PoseEstimatorStub(ch).Estimate(to_proto(body(dets=DETS[:2])), timeout=10)
+    md = dict(info.value.trailing_metadata())
+    assert info.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+    pushback_ms = int(md["grpc-retry-pushback-ms"])
+    assert pushback_ms == 1000 * int(md["retry-after"]) and pushback_ms >= 1000
+    before = _rejected(s, "queue_full")
+    with _retrying_channel(s.target) as ch:
+        stub = pose_service_pb2_grpc.PoseEstimatorStub(ch)
+        t0 = time.monotonic()
+        call = stub.Estimate.future(to_proto(body(dets=DETS[:2])), timeout=30)
+        assert _wait_until(lambda: _rejected(s, "queue_full") == before + 1)  # the first attempt was refused
+        s.gated.gate.set()  # the queue drains while grpc waits out the pushback
+        resp = call.result()
+        elapsed = time.monotonic() - t0
+    print(f"\n[retry] pushback {pushback_ms} ms, refused then served after {elapsed * 1000:.0f} ms")
+    assert len(resp.poses) == 2
+    assert _rejected(s, "queue_full") == before + 1  # one refusal, then the retry was served
+    assert elapsed >= pushback_ms / 1000
+    th.join(30)
+
+
+def test_grpc_retry_policy_does_not_retry_a_request_too_large(gated3):
+    """Other RESOURCE_EXHAUSTED answers (too large) carry pushback -1: the retry policy gives up at once."""
+    s = gated3
+    before = _rejected(s, "too_many_detections")
+    with _retrying_channel(s.target) as ch:
+        with pytest.raises(grpc.RpcError) as info:
+            pose_service_pb2_grpc.PoseEstimatorStub(ch).Estimate(to_proto(body(dets=DETS[:1] * 9)), timeout=10)
+    assert info.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+    assert dict(info.value.trailing_metadata())["grpc-retry-pushback-ms"] == "-1"
+    time.sleep(1.0)  # initialBackoff is 0.2 s: a retry would have arrived by now
+    assert _rejected(s, "too_many_detections") == before + 1

@@ -75,8 +75,8 @@ def test_validation_helpers():
     with pytest.raises(E.InvalidCamera, match="camera.fy"):
         validate_camera(CameraInput(fx=1, fy=0, cx=1, cy=1))
     c, s = np.cos(0.3), np.sin(0.3)
-    R, t = validate_pose(PoseInput(R=[c, -s, 0, s, c, 0, 0, 0, 1], t=[0, 0, 500]), "p", 1e-3)
-    assert np.allclose(R @ R.T, np.eye(3))
+    R, t, warning = validate_pose(PoseInput(R=[c, -s, 0, s, c, 0, 0, 0, 1], t=[0, 0, 500]), "p", 1e-3)
+    assert np.allclose(R @ R.T, np.eye(3)) and warning is None
     with pytest.raises(E.InvalidPose, match=r"p\.R"):  # a reflection is not a rotation
         validate_pose(PoseInput(R=[1, 0, 0, 0, 1, 0, 0, 0, -1], t=[0, 0, 500]), "p", 1e-3)
 

@@ -403,3 +403,45 @@ def test_recorded_drops_refuse_other_options(tiny, tmp_path, capsys):
               "--no-progress"])
     assert main(["--out", str(tmp_path / "z"), "--drops", str(tmp_path / "absent"), "--no-progress"]) == 2
     assert "--drops" in capsys.readouterr().err
+
+
+def test_trajectory_is_one_static_scene_on_a_smooth_path(tmp_path):
+    """``crt6d synth --trajectory``: consecutive frames of one static scene (every object's world pose is the
+    same in every frame), the camera moving a little from frame to frame, labels right, deterministic."""
+    _egl_or_skip()
+    args = ["--scenes", "1", "--images-per-scene", "6", "--seed", "5", "--width", "160", "--height", "120",
+            "--trajectory", "--orbit-deg", "30", "--orbit-elevation", "30", "34", "--orbit-distance", "600", "640",
+            "--targets", "2", "3", "--workers", "1", "--no-progress"]
+    root = tmp_path / "seq"
+    assert main(["--out", str(root), *args]) == 0
+    cams = json.loads((root / "000000" / "scene_camera.json").read_text())
+    gts = json.loads((root / "000000" / "scene_gt.json").read_text())
+    assert sorted(int(k) for k in gts) == list(range(6))
+    world, eyes = [], []
+    for k in sorted(gts, key=int):
+        T_w2c = np.eye(4)
+        T_w2c[:3, :3] = np.reshape(cams[k]["cam_R_w2c"], (3, 3))
+        T_w2c[:3, 3] = cams[k]["cam_t_w2c"]
+        eyes.append(-T_w2c[:3, :3].T @ T_w2c[:3, 3])
+        poses = []
+        for g in gts[k]:
+            T = np.eye(4)
+            T[:3, :3] = np.reshape(g["cam_R_m2c"], (3, 3))
+            T[:3, 3] = g["cam_t_m2c"]
+            poses.append(np.linalg.inv(T_w2c) @ T)
+        world.append(np.stack(poses))
+        assert [g["obj_id"] for g in gts[k]] == [g["obj_id"] for g in gts["0"]]
+    np.testing.assert_allclose(np.stack(world), np.broadcast_to(world[0], (6, *world[0].shape)), atol=1e-3)
+    steps = np.linalg.norm(np.diff(np.stack(eyes), axis=0), axis=1)
+    assert np.all(steps > 1.0) and steps.max() < 0.2 * np.linalg.norm(eyes[0]), steps  # moving, smoothly
+    _check_dataset(root, n_rays=40)
+    other = tmp_path / "again"
+    assert main(["--out", str(other), *args]) == 0
+    _assert_same_files(root, other)
+
+
+def test_trajectory_options_are_checked(tmp_path, capsys):
+    with pytest.raises(ValueError, match="orbit_distance"):
+        SynthConfig(out=str(tmp_path), trajectory=True, orbit_distance=(100.0, 900.0))
+    assert main(["--out", str(tmp_path / "x"), "--targets", "3", "40", "--no-progress"]) == 2
+    assert "--targets" in capsys.readouterr().err

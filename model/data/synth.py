@@ -29,6 +29,16 @@ truncated part counted in ``px_count_all`` / ``bbox_obj`` as BOP's calc_gt_info 
 = pixels where the instance wins the depth test of the full scene (exact; BOP estimates it from depth
 with a 15 mm tolerance), depth = camera z of the visible surface.
 
+With ``--trajectory`` a scene is a video instead: one static scene, and its images are consecutive frames
+of one smooth camera path around the cluster (``synth_scene.orbit_cameras``: ``--orbit-deg`` of azimuth
+over the sequence, elevation and distance moving smoothly within ``--orbit-elevation`` and
+``--orbit-distance``), with the lights fixed in the world and one sensor response for the whole sequence
+(its noise is new in every frame). Ground truth is written as for any scene, so tracking can be
+measured on it (``scripts/bench_tracking.py``)::
+
+    crt6d synth --models ../shared/lmo/models --out data/track_seq --trajectory --scenes 1 \
+                --images-per-scene 300 --targets 5 5 --seed 3
+
 Without pybullet (it has no wheels for some Pythons), record the drops where it is installed and render
 them elsewhere: ``crt6d synth ... --record-drops DIR`` writes each scene's resting poses (seconds a
 scene, no images), ``crt6d synth ... --drops DIR`` (same models, seed, scenes and options) renders from
@@ -57,7 +67,14 @@ from crt6d.model.data.drops import DropRecorded, NullRenderer, drop_path, record
 from crt6d.model.data.mesh import Mesh, read_ply
 from crt6d.model.data.procedural import procedural_objects, write_procedural_models
 from crt6d.model.data.render import Renderer
-from crt6d.model.data.synth_scene import Scene, build_scene, sample_camera, sample_lighting
+from crt6d.model.data.synth_scene import (
+    Scene,
+    build_scene,
+    move_lighting,
+    orbit_cameras,
+    sample_camera,
+    sample_lighting,
+)
 from crt6d.model.data.synth_sensor import SensorParams, apply_sensor
 from crt6d.model.data.synth_textures import PhotoSource
 
@@ -126,6 +143,10 @@ class SynthConfig:
     photo_fraction: float = 0.5     # share of textures that are photo crops when ``backgrounds`` is set
     upright_fraction: float = 0.5   # share of targets dropped standing upright (model +z up), the rest tumbling
     drops: str | None = None        # folder of recorded drops (``drops``) to replay instead of running pybullet
+    trajectory: bool = False        # a scene's images are consecutive frames of one smooth camera path
+    orbit_deg: float = 360.0        # trajectory: azimuth swept over the whole sequence, degrees
+    orbit_elevation: tuple[float, float] = (20.0, 50.0)  # trajectory: elevation goes lo -> hi -> lo, degrees
+    orbit_distance: tuple[float, float] = (600.0, 900.0)  # trajectory: distance to the cluster, mm
 
     def __post_init__(self) -> None:
         if self.scenes < 1 or self.images_per_scene < 1:
@@ -138,6 +159,11 @@ class SynthConfig:
             raise ValueError("photo_fraction must be in [0, 1]")
         if not 0.0 <= self.upright_fraction <= 1.0:
             raise ValueError("upright_fraction must be in [0, 1]")
+        el, dist = self.orbit_elevation, self.orbit_distance
+        if not (len(el) == 2 and 0.0 <= el[0] <= el[1] <= 89.0):
+            raise ValueError(f"orbit_elevation must be lo <= hi within [0, 89] degrees, got {el}")
+        if not (len(dist) == 2 and 200.0 <= dist[0] <= dist[1]):
+            raise ValueError(f"orbit_distance must be lo <= hi, lo >= 200 mm (outside the cluster), got {dist}")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -248,9 +274,11 @@ def render_scene(cfg: SynthConfig, scene_id: int) -> dict:
     for sub in ("rgb", "depth", "mask", "mask_visib"):
         (sdir / sub).mkdir(parents=True, exist_ok=True)
     scene_gt, scene_info, scene_cam, target_rows = {}, {}, {}, []
+    views = _trajectory_views(cfg, scene, scene_id) if cfg.trajectory else None
     for im_id in range(cfg.images_per_scene):
         irng = np.random.default_rng(np.random.SeedSequence([cfg.seed, scene_id, im_id]))
-        gts, infos, cam, counts = _render_image(cfg, ren, scene, irng, sdir, im_id)
+        view = None if views is None else views[im_id]
+        gts, infos, cam, counts = _render_image(cfg, ren, scene, irng, sdir, im_id, view)
         scene_gt[str(im_id)], scene_info[str(im_id)], scene_cam[str(im_id)] = gts, infos, cam
         target_rows += [(im_id, o, n) for o, n in sorted(counts.items())]
     for fname, obj in (("scene_gt.json", scene_gt), ("scene_gt_info.json", scene_info),
@@ -260,17 +288,33 @@ def render_scene(cfg: SynthConfig, scene_id: int) -> dict:
     return {"scene_id": scene_id, "targets": target_rows}
 
 
+def _trajectory_views(cfg: SynthConfig, scene: Scene, scene_id: int) -> list[tuple]:
+    """``--trajectory``: (camera, lights, background gain, sensor) of every frame of the scene's path; the
+    lights stay fixed in the world and the sensor is the same for the whole sequence."""
+    rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, scene_id, 2**31]))
+    cams = orbit_cameras(rng, scene, cfg.images_per_scene, cfg.orbit_deg, cfg.orbit_elevation, cfg.orbit_distance)
+    light = sample_lighting(rng, cams[0], scene.centre, scene.shadow_radius)
+    bg_gain = tuple(float(x) for x in rng.uniform(0.45, 1.2) * rng.uniform(0.9, 1.1, 3))
+    sensor = SensorParams.sample(rng)
+    return [(T, move_lighting(light, cams[0], T), bg_gain, sensor) for T in cams]
+
+
 def _render_image(cfg: SynthConfig, ren: Renderer, scene: Scene, rng: np.random.Generator, sdir: Path,
-                  im_id: int) -> tuple[list, list, dict, dict[int, int]]:
-    """Render and write one view; -> (scene_gt rows, scene_gt_info rows, scene_camera entry, visible counts)."""
+                  im_id: int, view: tuple | None = None) -> tuple[list, list, dict, dict[int, int]]:
+    """Render and write one view; -> (scene_gt rows, scene_gt_info rows, scene_camera entry, visible counts).
+    ``view``: (camera, lights, background gain, sensor) given (a trajectory frame); None: drawn from ``rng``."""
     K = cfg.camera.matrix
-    T_w2c = sample_camera(rng, scene, cfg.distance_range, cfg.elevation_range)
+    if view is None:
+        T_w2c = sample_camera(rng, scene, cfg.distance_range, cfg.elevation_range)
+        light = sample_lighting(rng, T_w2c, scene.centre, scene.shadow_radius)
+        bg_gain = tuple(float(x) for x in rng.uniform(0.45, 1.2) * rng.uniform(0.9, 1.1, 3))
+        sensor = SensorParams.sample(rng)
+    else:
+        T_w2c, light, bg_gain, sensor = view
     items = scene.draw_items(T_w2c)
     n_t = len(scene.targets)
-    light = sample_lighting(rng, T_w2c, scene.centre, scene.shadow_radius)
-    bg_gain = tuple(float(x) for x in rng.uniform(0.45, 1.2) * rng.uniform(0.9, 1.1, 3))
     out = ren.render(items, K, light, background="scene/bg", background_gain=bg_gain)
-    rgb = apply_sensor(out.rgb, SensorParams.sample(rng), rng)
+    rgb = apply_sensor(out.rgb, sensor, rng)
     depth_q = np.round(out.depth / cfg.depth_scale)
     depth_png = np.where((out.depth > 0) & (depth_q <= 65535), depth_q, 0).astype(np.uint16)
     masks = ren.render_masks(items[:n_t], K)
@@ -425,6 +469,17 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--drops", metavar="DIR",
                    help="replay the drops recorded in DIR (same models, seed, scenes and options) instead of "
                         "running pybullet")
+    p.add_argument("--targets", type=int, nargs=2, metavar=("LO", "HI"),
+                   help="target objects per scene, drawn in [LO, HI] (default: 3 .. 10, at most the models)")
+    p.add_argument("--trajectory", action="store_true",
+                   help="each scene is a video: one static scene, its images consecutive frames of one smooth "
+                        "camera path around the cluster (lights fixed in the world, one sensor response)")
+    p.add_argument("--orbit-deg", type=float, default=360.0,
+                   help="--trajectory: azimuth swept over the whole sequence, degrees (default 360)")
+    p.add_argument("--orbit-elevation", type=float, nargs=2, default=(20.0, 50.0), metavar=("LO", "HI"),
+                   help="--trajectory: the elevation rises from LO to HI degrees and back (default 20 50)")
+    p.add_argument("--orbit-distance", type=float, nargs=2, default=(600.0, 900.0), metavar=("LO", "HI"),
+                   help="--trajectory: distance to the cluster centre moves within LO..HI mm (default 600 900)")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -448,13 +503,20 @@ def main(argv: list[str] | None = None) -> int:
                           camera=cam, depth_scale=args.depth_scale, ssaa=args.ssaa, rgb_ext=args.rgb_format,
                           backgrounds=str(Path(args.backgrounds).resolve()) if args.backgrounds else None,
                           photo_fraction=args.photo_fraction, upright_fraction=args.upright_fraction,
-                          drops=str(Path(args.drops).resolve()) if args.drops else None)
+                          drops=str(Path(args.drops).resolve()) if args.drops else None,
+                          targets_range=tuple(args.targets) if args.targets else None,
+                          trajectory=args.trajectory, orbit_deg=args.orbit_deg,
+                          orbit_elevation=tuple(args.orbit_elevation), orbit_distance=tuple(args.orbit_distance))
+        if cfg.targets_range is not None and not 1 <= cfg.targets_range[0] <= cfg.targets_range[1]:
+            raise ValueError(f"--targets must be 1 <= LO <= HI, got {list(cfg.targets_range)}")
         if cfg.drops and not Path(cfg.drops).is_dir():
             raise FileNotFoundError(f"--drops: {args.drops} is not a folder")
         if cfg.backgrounds:
             PhotoSource(cfg.backgrounds)  # fail early, in the parent
-        if cfg.models != "procedural":
-            load_objects(cfg.models)  # fail early, in the parent
+        if cfg.models != "procedural" or cfg.targets_range is not None:
+            n_models = len(load_objects(cfg.models)[0])  # fail early, in the parent
+            if cfg.targets_range is not None and cfg.targets_range[1] > n_models:
+                raise ValueError(f"--targets: HI {cfg.targets_range[1]} exceeds the {n_models} models")
     except (ValueError, FileNotFoundError) as e:
         print(f"crt6d synth: {e}", file=sys.stderr)
         return 2

@@ -20,7 +20,7 @@ from crt6d.model.data.physics import drop_objects
 from crt6d.model.data.render import DrawItem, Lighting, Renderer
 from crt6d.model.data.synth_textures import PhotoSource, marker_board, random_distractor, scene_texture
 
-__all__ = ["Scene", "build_scene", "sample_camera", "sample_lighting"]
+__all__ = ["Scene", "build_scene", "sample_camera", "sample_lighting", "orbit_cameras", "move_lighting"]
 
 _WARM = np.array([1.0, 0.82, 0.62])
 _COOL = np.array([0.78, 0.88, 1.0])
@@ -236,3 +236,41 @@ def sample_camera(rng: np.random.Generator, scene: Scene, distance_range: tuple[
         if all(np.linalg.norm(eye - c) > r + 40.0 for c, r in bounds):
             break
     return _look_at(eye, look, roll)
+
+
+def orbit_cameras(rng: np.random.Generator, scene: Scene, n: int, orbit_deg: float,
+                  elevation_range: tuple[float, float], distance_range: tuple[float, float]) -> list[np.ndarray]:
+    """``n`` world->camera poses along one smooth path around the cluster (``crt6d synth --trajectory``):
+    the azimuth sweeps ``orbit_deg`` degrees at a constant rate (start and direction drawn from ``rng``),
+    the elevation rises from the low end of ``elevation_range`` to the high end and back once, the
+    distance goes through ``distance_range`` twice (both as cosines, so speed is smooth and the path
+    starts and ends at the low ends); the camera always looks at the cluster centre with one small,
+    constant roll."""
+    az0 = rng.uniform(0, 2 * np.pi)
+    direction = 1.0 if rng.random() < 0.5 else -1.0
+    roll = math.radians(rng.normal(0, 3.0))
+    look = scene.centre.copy()
+    look[2] = max(look[2], 0.0)
+    el_lo, el_hi = (math.radians(x) for x in elevation_range)
+    d_lo, d_hi = distance_range
+    out = []
+    for k in range(n):
+        s = k / max(1, n - 1)
+        az = az0 + direction * math.radians(orbit_deg) * s
+        el = el_lo + (el_hi - el_lo) * (0.5 - 0.5 * math.cos(2 * math.pi * s))
+        d = d_lo + (d_hi - d_lo) * (0.5 - 0.5 * math.cos(4 * math.pi * s))
+        eye = look + d * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+        out.append(_look_at(eye, look, roll))
+    return out
+
+
+def move_lighting(light: Lighting, T_from: np.ndarray, T_to: np.ndarray) -> Lighting:
+    """The same world-fixed lights (drawn for the camera ``T_from``, world->camera) seen from ``T_to``:
+    directions and the shadow centre are re-expressed in the new camera frame."""
+    R = T_to[:3, :3] @ T_from[:3, :3].T
+    dirs = [tuple(float(x) for x in R @ np.asarray(d, np.float64)) for d in light.directions]
+    centre = light.shadow_centre
+    if centre is not None:
+        world = T_from[:3, :3].T @ (np.asarray(centre, np.float64) - T_from[:3, 3])
+        centre = tuple(float(x) for x in T_to[:3, :3] @ world + T_to[:3, 3])
+    return dataclasses.replace(light, directions=dirs, shadow_centre=centre)

@@ -20,6 +20,13 @@ What is measured (docs/architecture.md#evaluation; definitions in :mod:`metrics`
 - Hold from the truth (``hold_from_truth``, GT boxes, on by default, ``--no-hold`` skips it): a second
   pass that starts every crop from its exact true pose and counts per iteration the targets still
   within 0.1 d, with the median rotation and depth drift: whether a right start stays right.
+- Confidence (``confidence``, with a checkpoint that has a verification head): per iteration the AUROC
+  of the poses' confidence for ADD(-S)@0.1d hits, the expected calibration error (10 bins), the hit rate
+  of the most confident quarter against all, the per-estimate confidences and hits (pool splits with
+  ``python -m crt6d.model.eval.confidence``) and a reliability plot (``--reliability-png``, default
+  beside ``--summary`` / ``--out``). The results CSV's ``score`` is then the confidence.
+- Anytime refinement (``--until converged --min-update-deg D --min-update-mm M``): the served stopping
+  rule; ``refinement`` records the mean steps, the stop reasons and the network's crops/s.
 
 All numbers are percentages. Boxes: ``--boxes gt`` crops every valid target GT instance from its
 ``bbox_visib`` (optionally jittered, seeded; score 1), ``--boxes FILE`` uses a BOP-style detection file
@@ -84,6 +91,11 @@ class EvalConfig:
     vsd: str = "auto"  # auto | off
     init_gt_noise: tuple[float, float, float] | None = None  # (deg, crop sides, log-depth) sigmas
     hold: bool = True  # with GT boxes: also refine from the true pose ("a right start stays right")
+    until: str = "all"  # anytime refinement as served: all | converged
+    min_update_deg: float = 6.0  # the service's defaults (crt6d.service.core.DEFAULT_MIN_UPDATE_*)
+    min_update_mm: float = 12.0
+    reliability_png: Path | None = None  # the reliability plot (default: beside --summary / --out)
+    summary_path: Path | None = None  # where main writes the JSON summary (places the default plot)
 
 
 def jitter_bbox(bbox, f: float, rng: np.random.Generator) -> tuple[float, float, float, float]:
@@ -236,13 +248,16 @@ def init_from_noisy_gt(requests: Sequence[CropRequest], gts_by_key: dict, images
 
 
 def run_model(core, images: dict, requests: Sequence[CropRequest], n_iter: int | None, batch: int,
-              progress: bool) -> Predictions:
+              progress: bool, until: str = "all", min_update_deg: float = 0.0,
+              min_update_mm: float = 0.0) -> Predictions:
     """Crop, batch and run ``requests`` through the inference core (:class:`crt6d.model.inference.
     InferenceCore`, the code ``crt6d serve`` runs: same crops, tensors, precision and channels_last),
     sorted by image so each image is decoded once. ``images[(scene, im)]`` is a BopImage. Per-image
     time = its crops' crop time + their share (by count) of each batch's model time (after the core's
     untimed warm-up). On CUDA the ``.cpu()`` copy of the outputs synchronises, so the model time is
-    the real compute time."""
+    the real compute time. ``until`` / ``min_update_deg`` / ``min_update_mm``: anytime refinement as
+    served (``all`` or ``converged``; a crop that stopped early repeats its last pose, and confidence, up
+    to T)."""
     from crt6d.model.inference import CropInput
 
     n = core.n_refiners if n_iter is None else int(n_iter)
@@ -253,6 +268,10 @@ def run_model(core, images: dict, requests: Sequence[CropRequest], n_iter: int |
     order = sorted(range(len(requests)), key=lambda i: (requests[i].scene_id, requests[i].im_id))
     R_out: list[np.ndarray | None] = [None] * len(requests)
     t_out: list[np.ndarray | None] = [None] * len(requests)
+    c_out: list[np.ndarray | None] = [None] * len(requests)
+    ran = np.zeros(len(requests), np.int64)
+    reasons = [""] * len(requests)
+    model_s = 0.0
     image_time: dict[tuple[int, int], float] = defaultdict(float)
     image_size: dict[tuple[int, int], tuple[int, int]] = {}
     bar = tqdm(total=len(requests), desc="eval crops", unit="crop", disable=not progress, file=sys.stderr) if tqdm else None
@@ -271,13 +290,21 @@ def run_model(core, images: dict, requests: Sequence[CropRequest], n_iter: int |
                 image_size[key] = (int(cache_img.shape[1]), int(cache_img.shape[0]))
             (crop,), (box,) = core.crop(cache_img, [r.bbox])
             crops.append(CropInput(crop, core.objects.index_of(r.obj_id), box,
-                                   np.asarray(images[key].K, np.float64), n, r.init_R, r.init_t))
+                                   np.asarray(images[key].K, np.float64), n, r.init_R, r.init_t,
+                                   bbox=np.asarray(r.bbox, np.float64), until=until,
+                                   min_update_deg=min_update_deg, min_update_mm=min_update_mm))
             image_time[key] += time.perf_counter() - t0
         t0 = time.perf_counter()
         outs, _ = core.run(crops)
+        model_s += time.perf_counter() - t0
         dt = (time.perf_counter() - t0) / len(idx)
         for o, i in zip(outs, idx):
-            R_out[i], t_out[i] = o.R, o.t
+            pad = n + 1 - len(o.R)  # stopped early: its last pose stands for the later iterations
+            R_out[i] = np.concatenate([o.R, np.repeat(o.R[-1:], pad, 0)]) if pad else o.R
+            t_out[i] = np.concatenate([o.t, np.repeat(o.t[-1:], pad, 0)]) if pad else o.t
+            if o.confidence is not None:
+                c_out[i] = np.concatenate([o.confidence, np.repeat(o.confidence[-1:], pad)]) if pad else o.confidence
+            ran[i], reasons[i] = o.iterations_run, o.stop_reason
             image_time[(requests[i].scene_id, requests[i].im_id)] += dt
         if bar is not None:
             bar.update(len(idx))
@@ -285,7 +312,9 @@ def run_model(core, images: dict, requests: Sequence[CropRequest], n_iter: int |
         bar.close()
     if not requests:
         return Predictions(np.zeros((0, n + 1, 3, 3)), np.zeros((0, n + 1, 3)), {})
-    return Predictions(np.stack(R_out), np.stack(t_out), dict(image_time), image_size)
+    conf = np.stack(c_out) if all(c is not None for c in c_out) else None
+    return Predictions(np.stack(R_out), np.stack(t_out), dict(image_time), image_size, confidence=conf,
+                       iterations_run=ran, stop_reason=reasons, model_s=model_s)
 
 
 # ----------------------------------------------------------------------------------------- scoring
@@ -495,6 +524,31 @@ def hold_from_truth(core, images: dict, requests: Sequence[CropRequest], groups_
     return {"start": "ground truth (exact), GT boxes; iteration 0 is the start", "iterations": per_iter}
 
 
+CONFIDENCE_HIT_FACTOR = 0.1  # what the confidence estimates: ADD(-S) < 0.1 d
+
+
+def confidence_summary(conf: np.ndarray | None, hits: np.ndarray, cfg: EvalConfig, core) -> dict:
+    """The summary's ``confidence`` block: per iteration AUROC, ECE (10 bins), the most confident quarter's
+    hit rate (:mod:`.confidence`), the reliability plot's path and the per-estimate confidences and hits
+    (for pooling splits: ``python -m crt6d.model.eval.confidence``)."""
+    from . import confidence as C
+
+    if conf is None:
+        why = "the checkpoint has no verification head" if not core.has_confidence else "no estimates"
+        return {"available": False, "reason": why}
+    per_iter = C.report(conf, hits)
+    png = cfg.reliability_png
+    if png is None and (cfg.summary_path or cfg.out) is not None:
+        base = Path(cfg.summary_path or cfg.out)
+        png = base.with_name(base.stem + "_reliability.png")
+    if png is not None:
+        C.reliability_png(png, per_iter, f"{cfg.checkpoint.name} on {cfg.split or cfg.data.name}: confidence vs "
+                                         "ADD(-S)@0.1d hits")
+    return {"available": True, "hit": f"ADD(-S) < {CONFIDENCE_HIT_FACTOR:g} d (unpaired estimates are misses)",
+            "iterations": per_iter, "reliability_png": None if png is None else str(png),
+            "per_estimate": {"confidence": np.round(conf, 5).tolist(), "hit": hits.astype(int).tolist()}}
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="crt6d eval", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -512,6 +566,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-hold", action="store_true",
                    help="skip the second pass from the true pose (with --boxes gt the summary's hold_from_truth: "
                         "the targets still within 0.1 d after each iteration when started right)")
+    p.add_argument("--until", default="all", choices=("all", "converged"),
+                   help="anytime refinement as served: every step (all) or until the last update is below "
+                        "--min-update-deg and --min-update-mm (converged); a crop that stopped keeps its pose "
+                        "for the later iterations")
+    p.add_argument("--min-update-deg", type=float, default=6.0, help="with --until converged (default 6, as served)")
+    p.add_argument("--min-update-mm", type=float, default=12.0, help="with --until converged (default 12, as served)")
+    p.add_argument("--reliability-png", type=Path, default=None,
+                   help="the confidence's reliability plot (default: beside --summary, else --out: "
+                        "STEM_reliability.png; none without either)")
     p.add_argument("--batch", type=int, default=16, help="crops per forward pass")
     p.add_argument("--device", default="cpu", help="torch device (auto, cpu, cuda, cuda:0)")
     p.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16", "fp16"),
@@ -582,8 +645,11 @@ def evaluate(cfg: EvalConfig, log=print) -> dict:
 
     # network
     log(f"eval: {len(images)} images, {len(targets)} targets, {len(requests)} crops, device {cfg.device}")
-    preds = run_model(core, images, requests, cfg.iterations, cfg.batch, cfg.progress)
+    anytime = {} if cfg.until == "all" else {"until": cfg.until, "min_update_deg": cfg.min_update_deg,
+                                              "min_update_mm": cfg.min_update_mm}
+    preds = run_model(core, images, requests, cfg.iterations, cfg.batch, cfg.progress, **anytime)
     n_iters = preds.R.shape[1] if len(requests) else (cfg.iterations or 0) + 1
+    hits = np.zeros((len(requests), n_iters))  # per estimate and iteration: within 0.1 d of its GT
     image_time = {k: preds.image_time.get(k, 0.0) for k in image_keys}
 
     # BOP errors of every (request, GT) pair for all iterations; VSD only with depth + a renderer
@@ -594,12 +660,17 @@ def evaluate(cfg: EvalConfig, log=print) -> dict:
     for it in range(n_iters):
         ests, ests_gt = [], defaultdict(list)
         for i, r in enumerate(requests):
-            e = IndexedEstimate(i, scene_id=r.scene_id, im_id=r.im_id, obj_id=r.obj_id, score=r.score,
+            # the results CSV's score: the pose's confidence when the checkpoint has a verification head
+            score = float(preds.confidence[i, it]) if preds.confidence is not None else r.score
+            e = IndexedEstimate(i, scene_id=r.scene_id, im_id=r.im_id, obj_id=r.obj_id, score=score,
                                  R=preds.R[i, it], t=preds.t[i, it],
                                  time=round(image_time.get((r.scene_id, r.im_id), 0.0), 6))
             ests.append(e)
             ests_gt[(r.scene_id, r.im_id, r.obj_id)].append((e, r.gt_id))
         pairs = pair_estimates(ests_gt, groups_gt, objs)
+        for g, e, err in pairs:
+            if e is not None:
+                hits[e.req, it] = float(err < CONFIDENCE_HIT_FACTOR * objs[g.obj_id].diameter)
         add_m = add_type_metrics(pairs, objs)
         bop_m = bop_metrics(ests, gts, targets, objs,
                             lambda e, g, _it=it: {n: v[_it] for n, v in pair_err[(e.req, g.gt_id)].items()})
@@ -624,6 +695,7 @@ def evaluate(cfg: EvalConfig, log=print) -> dict:
         log("eval: second pass from the true pose (hold_from_truth; --no-hold skips it)")
         hold = hold_from_truth(core, images, requests, groups_gt, objs, cfg.iterations, cfg.batch, cfg.progress)
 
+    conf_block = confidence_summary(preds.confidence, hits, cfg, core)
     times = [v for v in image_time.values()]
     summary = {
         "checkpoint": str(cfg.checkpoint),
@@ -642,6 +714,14 @@ def evaluate(cfg: EvalConfig, log=print) -> dict:
         "final_iteration": n_iters - 1,
         "ar_vsd": vsd_info,
         "hold_from_truth": hold,
+        "confidence": conf_block,
+        "refinement": {"until": cfg.until,
+                       **({"min_update_deg": cfg.min_update_deg, "min_update_mm": cfg.min_update_mm}
+                          if cfg.until == "converged" else {}),
+                       "mean_iterations_run": round(float(np.mean(preds.iterations_run)), 4)
+                       if preds.iterations_run is not None and len(requests) else None,
+                       "stop_reasons": {k: preds.stop_reason.count(k) for k in sorted(set(preds.stop_reason or []))},
+                       "model_crops_per_s": round(len(requests) / preds.model_s, 2) if preds.model_s > 0 else None},
         "results_csv": csv_paths,
         "time_per_image_s": {"mean": round(float(np.mean(times)), 6) if times else None,
                              "note": "crop + network share per image; no detector, no image decoding"},
@@ -674,6 +754,23 @@ def format_table(summary: dict) -> str:
         n = next(iter(summary["iterations"].values()))["overall"]["n"]
         lines.append(f"add_s_0.1d 95 % interval (Wilson, n = {n}): "
                      + "  ".join(f"{it}: {lo:.1f}-{hi:.1f}" for it, (lo, hi) in cis))
+    conf = summary.get("confidence") or {}
+    if conf.get("available"):
+        from .confidence import format_report
+
+        lines.append("confidence (hit: ADD(-S) < 0.1 d), per iteration:")
+        lines.append(format_report(conf["iterations"]))
+        if conf.get("reliability_png"):
+            lines.append(f"reliability plot: {conf['reliability_png']}")
+    elif conf:
+        lines.append(f"confidence unavailable: {conf.get('reason')}")
+    ref = summary.get("refinement") or {}
+    if ref.get("until", "all") != "all":
+        lines.append(f"refinement until {ref['until']} (min update {ref.get('min_update_deg')} deg, "
+                     f"{ref.get('min_update_mm')} mm): mean steps {ref.get('mean_iterations_run')}, "
+                     f"stops {ref.get('stop_reasons')}")
+    if ref.get("model_crops_per_s"):
+        lines.append(f"network crops/s (this process, batches of the eval): {ref['model_crops_per_s']}")
     hold = summary.get("hold_from_truth")
     if hold:
         its = hold["iterations"]
@@ -720,7 +817,9 @@ def main(argv: list[str] | None = None) -> int:
                      models=args.models, max_images=args.max_images,
                      progress=not args.no_progress, vsd="off" if args.no_vsd else "auto",
                      init_gt_noise=tuple(args.init_gt_noise) if args.init_gt_noise else None,
-                     hold=not args.no_hold)
+                     hold=not args.no_hold, until=args.until, min_update_deg=args.min_update_deg,
+                     min_update_mm=args.min_update_mm, reliability_png=args.reliability_png,
+                     summary_path=args.summary)
     if cfg.out is not None:
         try:
             results.parse_result_filename(cfg.out)

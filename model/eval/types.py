@@ -42,9 +42,16 @@ class ObjectData:
 
 @dataclass
 class Predictions:
-    """R [N,T,3,3], t [N,T,3] for the N requests (T = iterations + 1); seconds per image."""
+    """R [N,T,3,3], t [N,T,3] for the N requests (T = iterations + 1); seconds per image. A crop that
+    stopped refining early (``crt6d eval --until``) repeats its last pose up to T. ``confidence`` [N,T]
+    (None without a verification head), ``iterations_run`` [N], ``stop_reason`` (N strings) and
+    ``model_s`` (the network's time, all batches) come with the poses."""
 
     R: np.ndarray
     t: np.ndarray
     image_time: dict[tuple[int, int], float] = field(default_factory=dict)
     image_size: dict[tuple[int, int], tuple[int, int]] = field(default_factory=dict)  # (width, height)
+    confidence: np.ndarray | None = None
+    iterations_run: np.ndarray | None = None
+    stop_reason: list[str] | None = None
+    model_s: float = 0.0

@@ -51,16 +51,28 @@ class Detection(_message.Message):
     def __init__(self, obj_id: _Optional[int] = ..., bbox: _Optional[_Iterable[float]] = ..., score: _Optional[float] = ..., initial_pose: _Optional[_Union[Pose, _Mapping]] = ...) -> None: ...
 
 class Options(_message.Message):
-    __slots__ = ("iterations", "trace", "trace_keypoints", "deadline_ms")
+    __slots__ = ("iterations", "trace", "trace_keypoints", "deadline_ms", "until", "min_update_deg", "min_update_mm", "min_confidence", "track", "track_min_confidence")
     ITERATIONS_FIELD_NUMBER: _ClassVar[int]
     TRACE_FIELD_NUMBER: _ClassVar[int]
     TRACE_KEYPOINTS_FIELD_NUMBER: _ClassVar[int]
     DEADLINE_MS_FIELD_NUMBER: _ClassVar[int]
+    UNTIL_FIELD_NUMBER: _ClassVar[int]
+    MIN_UPDATE_DEG_FIELD_NUMBER: _ClassVar[int]
+    MIN_UPDATE_MM_FIELD_NUMBER: _ClassVar[int]
+    MIN_CONFIDENCE_FIELD_NUMBER: _ClassVar[int]
+    TRACK_FIELD_NUMBER: _ClassVar[int]
+    TRACK_MIN_CONFIDENCE_FIELD_NUMBER: _ClassVar[int]
     iterations: int
     trace: bool
     trace_keypoints: bool
     deadline_ms: int
-    def __init__(self, iterations: _Optional[int] = ..., trace: _Optional[bool] = ..., trace_keypoints: _Optional[bool] = ..., deadline_ms: _Optional[int] = ...) -> None: ...
+    until: str
+    min_update_deg: float
+    min_update_mm: float
+    min_confidence: float
+    track: bool
+    track_min_confidence: float
+    def __init__(self, iterations: _Optional[int] = ..., trace: _Optional[bool] = ..., trace_keypoints: _Optional[bool] = ..., deadline_ms: _Optional[int] = ..., until: _Optional[str] = ..., min_update_deg: _Optional[float] = ..., min_update_mm: _Optional[float] = ..., min_confidence: _Optional[float] = ..., track: _Optional[bool] = ..., track_min_confidence: _Optional[float] = ...) -> None: ...
 
 class EstimateRequest(_message.Message):
     __slots__ = ("encoded", "raw", "camera", "detections", "options", "request_id", "frame_id")
@@ -81,19 +93,21 @@ class EstimateRequest(_message.Message):
     def __init__(self, encoded: _Optional[bytes] = ..., raw: _Optional[_Union[RawImage, _Mapping]] = ..., camera: _Optional[_Union[Camera, _Mapping]] = ..., detections: _Optional[_Iterable[_Union[Detection, _Mapping]]] = ..., options: _Optional[_Union[Options, _Mapping]] = ..., request_id: _Optional[str] = ..., frame_id: _Optional[int] = ...) -> None: ...
 
 class TraceStep(_message.Message):
-    __slots__ = ("iteration", "r", "t", "keypoints")
+    __slots__ = ("iteration", "r", "t", "keypoints", "confidence")
     ITERATION_FIELD_NUMBER: _ClassVar[int]
     R_FIELD_NUMBER: _ClassVar[int]
     T_FIELD_NUMBER: _ClassVar[int]
     KEYPOINTS_FIELD_NUMBER: _ClassVar[int]
+    CONFIDENCE_FIELD_NUMBER: _ClassVar[int]
     iteration: int
     r: _containers.RepeatedScalarFieldContainer[float]
     t: _containers.RepeatedScalarFieldContainer[float]
     keypoints: _containers.RepeatedScalarFieldContainer[float]
-    def __init__(self, iteration: _Optional[int] = ..., r: _Optional[_Iterable[float]] = ..., t: _Optional[_Iterable[float]] = ..., keypoints: _Optional[_Iterable[float]] = ...) -> None: ...
+    confidence: float
+    def __init__(self, iteration: _Optional[int] = ..., r: _Optional[_Iterable[float]] = ..., t: _Optional[_Iterable[float]] = ..., keypoints: _Optional[_Iterable[float]] = ..., confidence: _Optional[float] = ...) -> None: ...
 
 class PoseResult(_message.Message):
-    __slots__ = ("obj_id", "bbox", "r", "t", "score", "iterations_run", "trace")
+    __slots__ = ("obj_id", "bbox", "r", "t", "score", "iterations_run", "trace", "warnings", "confidence", "stop_reason", "detection", "track_id")
     OBJ_ID_FIELD_NUMBER: _ClassVar[int]
     BBOX_FIELD_NUMBER: _ClassVar[int]
     R_FIELD_NUMBER: _ClassVar[int]
@@ -101,6 +115,11 @@ class PoseResult(_message.Message):
     SCORE_FIELD_NUMBER: _ClassVar[int]
     ITERATIONS_RUN_FIELD_NUMBER: _ClassVar[int]
     TRACE_FIELD_NUMBER: _ClassVar[int]
+    WARNINGS_FIELD_NUMBER: _ClassVar[int]
+    CONFIDENCE_FIELD_NUMBER: _ClassVar[int]
+    STOP_REASON_FIELD_NUMBER: _ClassVar[int]
+    DETECTION_FIELD_NUMBER: _ClassVar[int]
+    TRACK_ID_FIELD_NUMBER: _ClassVar[int]
     obj_id: int
     bbox: _containers.RepeatedScalarFieldContainer[float]
     r: _containers.RepeatedScalarFieldContainer[float]
@@ -108,7 +127,36 @@ class PoseResult(_message.Message):
     score: float
     iterations_run: int
     trace: _containers.RepeatedCompositeFieldContainer[TraceStep]
-    def __init__(self, obj_id: _Optional[int] = ..., bbox: _Optional[_Iterable[float]] = ..., r: _Optional[_Iterable[float]] = ..., t: _Optional[_Iterable[float]] = ..., score: _Optional[float] = ..., iterations_run: _Optional[int] = ..., trace: _Optional[_Iterable[_Union[TraceStep, _Mapping]]] = ...) -> None: ...
+    warnings: _containers.RepeatedScalarFieldContainer[str]
+    confidence: float
+    stop_reason: str
+    detection: int
+    track_id: int
+    def __init__(self, obj_id: _Optional[int] = ..., bbox: _Optional[_Iterable[float]] = ..., r: _Optional[_Iterable[float]] = ..., t: _Optional[_Iterable[float]] = ..., score: _Optional[float] = ..., iterations_run: _Optional[int] = ..., trace: _Optional[_Iterable[_Union[TraceStep, _Mapping]]] = ..., warnings: _Optional[_Iterable[str]] = ..., confidence: _Optional[float] = ..., stop_reason: _Optional[str] = ..., detection: _Optional[int] = ..., track_id: _Optional[int] = ...) -> None: ...
+
+class LostTrack(_message.Message):
+    __slots__ = ("track_id", "obj_id", "reason")
+    TRACK_ID_FIELD_NUMBER: _ClassVar[int]
+    OBJ_ID_FIELD_NUMBER: _ClassVar[int]
+    REASON_FIELD_NUMBER: _ClassVar[int]
+    track_id: int
+    obj_id: int
+    reason: str
+    def __init__(self, track_id: _Optional[int] = ..., obj_id: _Optional[int] = ..., reason: _Optional[str] = ...) -> None: ...
+
+class RejectedPose(_message.Message):
+    __slots__ = ("detection", "obj_id", "bbox", "confidence", "reason")
+    DETECTION_FIELD_NUMBER: _ClassVar[int]
+    OBJ_ID_FIELD_NUMBER: _ClassVar[int]
+    BBOX_FIELD_NUMBER: _ClassVar[int]
+    CONFIDENCE_FIELD_NUMBER: _ClassVar[int]
+    REASON_FIELD_NUMBER: _ClassVar[int]
+    detection: int
+    obj_id: int
+    bbox: _containers.RepeatedScalarFieldContainer[float]
+    confidence: float
+    reason: str
+    def __init__(self, detection: _Optional[int] = ..., obj_id: _Optional[int] = ..., bbox: _Optional[_Iterable[float]] = ..., confidence: _Optional[float] = ..., reason: _Optional[str] = ...) -> None: ...
 
 class Timing(_message.Message):
     __slots__ = ("decode_ms", "queue_ms", "compute_ms", "total_ms")
@@ -123,7 +171,7 @@ class Timing(_message.Message):
     def __init__(self, decode_ms: _Optional[float] = ..., queue_ms: _Optional[float] = ..., compute_ms: _Optional[float] = ..., total_ms: _Optional[float] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("name", "preset", "input_size", "n_refiners", "checkpoint", "checkpoint_sha256", "device", "precision", "random_weights")
+    __slots__ = ("name", "preset", "input_size", "n_refiners", "checkpoint", "checkpoint_sha256", "device", "precision", "random_weights", "confidence")
     NAME_FIELD_NUMBER: _ClassVar[int]
     PRESET_FIELD_NUMBER: _ClassVar[int]
     INPUT_SIZE_FIELD_NUMBER: _ClassVar[int]
@@ -133,6 +181,7 @@ class ModelInfo(_message.Message):
     DEVICE_FIELD_NUMBER: _ClassVar[int]
     PRECISION_FIELD_NUMBER: _ClassVar[int]
     RANDOM_WEIGHTS_FIELD_NUMBER: _ClassVar[int]
+    CONFIDENCE_FIELD_NUMBER: _ClassVar[int]
     name: str
     preset: str
     input_size: int
@@ -142,21 +191,26 @@ class ModelInfo(_message.Message):
     device: str
     precision: str
     random_weights: bool
-    def __init__(self, name: _Optional[str] = ..., preset: _Optional[str] = ..., input_size: _Optional[int] = ..., n_refiners: _Optional[int] = ..., checkpoint: _Optional[str] = ..., checkpoint_sha256: _Optional[str] = ..., device: _Optional[str] = ..., precision: _Optional[str] = ..., random_weights: _Optional[bool] = ...) -> None: ...
+    confidence: bool
+    def __init__(self, name: _Optional[str] = ..., preset: _Optional[str] = ..., input_size: _Optional[int] = ..., n_refiners: _Optional[int] = ..., checkpoint: _Optional[str] = ..., checkpoint_sha256: _Optional[str] = ..., device: _Optional[str] = ..., precision: _Optional[str] = ..., random_weights: _Optional[bool] = ..., confidence: _Optional[bool] = ...) -> None: ...
 
 class EstimateResponse(_message.Message):
-    __slots__ = ("poses", "timing", "model", "request_id", "frame_id")
+    __slots__ = ("poses", "timing", "model", "request_id", "frame_id", "rejected", "lost_tracks")
     POSES_FIELD_NUMBER: _ClassVar[int]
     TIMING_FIELD_NUMBER: _ClassVar[int]
     MODEL_FIELD_NUMBER: _ClassVar[int]
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     FRAME_ID_FIELD_NUMBER: _ClassVar[int]
+    REJECTED_FIELD_NUMBER: _ClassVar[int]
+    LOST_TRACKS_FIELD_NUMBER: _ClassVar[int]
     poses: _containers.RepeatedCompositeFieldContainer[PoseResult]
     timing: Timing
     model: ModelInfo
     request_id: str
     frame_id: int
-    def __init__(self, poses: _Optional[_Iterable[_Union[PoseResult, _Mapping]]] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ..., model: _Optional[_Union[ModelInfo, _Mapping]] = ..., request_id: _Optional[str] = ..., frame_id: _Optional[int] = ...) -> None: ...
+    rejected: _containers.RepeatedCompositeFieldContainer[RejectedPose]
+    lost_tracks: _containers.RepeatedCompositeFieldContainer[LostTrack]
+    def __init__(self, poses: _Optional[_Iterable[_Union[PoseResult, _Mapping]]] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ..., model: _Optional[_Union[ModelInfo, _Mapping]] = ..., request_id: _Optional[str] = ..., frame_id: _Optional[int] = ..., rejected: _Optional[_Iterable[_Union[RejectedPose, _Mapping]]] = ..., lost_tracks: _Optional[_Iterable[_Union[LostTrack, _Mapping]]] = ...) -> None: ...
 
 class Error(_message.Message):
     __slots__ = ("code", "http_status", "message", "field", "reason", "retry_after_s")

@@ -1,0 +1,497 @@
+"""Tracking on a gRPC stream (``options.track``): boxes once, poses every frame (docs/tracking.md).
+
+A :class:`TrackSet` belongs to one ``StreamEstimate`` call and dies with it. It holds at most
+``stream_max_tracks`` tracks, one per object instance: the last pose, confidence, box and score. A
+tracking frame (``options.track`` true) is estimated by :func:`run_tracked`:
+
+1. the image is decoded at once (overlapping the previous frame's model work);
+2. the frame waits for its turn: tracking frames of a stream update the tracks strictly in frame order
+   (:class:`FrameTurn`; a frame that fails or is cancelled passes its turn on only after the frame
+   before it is done);
+3. the plan (:meth:`TrackSet.plan`, pure): each detection of the frame is matched to a live track of
+   the same object by box overlap (greedy, IoU of the detection box and the track's box projected with
+   this frame's K, at least :data:`MATCH_IOU`); a matched track is re-anchored on the detection (the pose
+   runs from the coarse head, or from the detection's ``initial_pose``, as in any request); an unmatched
+   one starts a new track. A frame's detections of an object stand for every instance of it in view: the
+   object's tracks that none of them matched end (``superseded``). Every other live track is refined from
+   its last pose (the ``initial_pose`` path) in the box of its model projected with that pose, unless
+   that box has left the image;
+4. the crops run in two groups that batch together: detections with ``options.iterations`` (default
+   all), tracked poses with ``options.iterations`` or, unset, the server's ``track_iterations``;
+5. the update (:meth:`TrackSet.commit`) moves each tracked pose ``track_smoothing`` of the way from its
+   last pose to the refined one (:meth:`TrackSet.smooth`; 1, the default, takes the refined pose),
+   applies the rules below, numbers new tracks (ids > 0, never reused within a stream)
+   and returns the poses (detections first, in request order, then one per other live track by id),
+   each with its ``track_id``, and ``lost_tracks``.
+
+Only a frame that succeeds changes the tracks: a frame with an error (bad input, a full queue, a
+deadline) is reported in-band and leaves every track as it was; a frame that the ``latest`` stream mode
+drops never runs, so it advances no track (its detections are dropped with it).
+
+A track ends (``LostTrack.reason``) when, after this frame's estimate,
+
+* ``low_confidence``: the pose has a confidence (a checkpoint with a verification head) below
+  ``options.track_min_confidence`` (default ``--track-min-confidence``), or the pose went to
+  ``rejected`` (``options.min_confidence``);
+* ``left_image``: less than :data:`MIN_INSIDE` of its projected box lies inside the image (checked
+  before the frame runs too: such a track gets no crop);
+* ``implausible``: the pose fails the sanity rule: depth below 1 mm or non-finite, a projected box
+  smaller than :data:`MIN_BOX_PX` or larger than :data:`MAX_BOX_IMAGES` image sizes, or a tracked
+  (not re-detected) pose that moved more than :data:`MAX_JUMP_DIAMETERS` object diameters in one frame;
+* ``superseded``: the frame has detections of its object and none of them matched it (see 3.; a caller
+  that adds one new instance of an object already tracked sends the tracked instances' boxes too);
+* ``duplicate``: another track of the same object overlaps it by :data:`DUPLICATE_IOU` or more and was
+  confirmed by a detection more recently;
+* ``evicted``: the stream holds ``stream_max_tracks`` tracks and a new detection needs one: the track that
+  a detection confirmed longest ago (not in this frame) makes room. When every track was confirmed in this
+  frame, the new detection's pose comes back without a track (``track_id`` 0) and with a warning.
+
+Without a confidence (checkpoints without the head, such as the tiny test models) only the box and
+sanity rules apply. The frame's pose of an ended track is still returned; the object's next
+detection starts a new track.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import copy
+import dataclasses
+import math
+import time
+
+import cv2
+import numpy as np
+
+from crt6d.service.errors import DeadlineExceeded, InvalidOption, NonFinitePose
+from crt6d.service.images import decode_image
+from crt6d.service.schemas import DetectionInput, EstimateResult, ImageInput, LostTrack, PoseResult, Timing
+
+#: a detection continues a track of its object when their boxes overlap by at least this IoU
+MATCH_IOU = 0.2
+#: a track ends when less than this share of its projected box lies inside the image
+MIN_INSIDE = 0.25
+#: sanity: a projected box side below this (px) or above this many image sizes ends a track
+MIN_BOX_PX = 2.0
+MAX_BOX_IMAGES = 4.0
+#: sanity: a tracked pose that moved more than this many diameters in one frame ends its track
+MAX_JUMP_DIAMETERS = 1.0
+#: two tracks of one object whose boxes overlap this much are one instance: the older confirmation ends
+DUPLICATE_IOU = 0.5
+#: model points projected for a track's box (a subsample of the object set's points)
+BOX_POINTS = 256
+
+REASONS = ("low_confidence", "left_image", "implausible", "superseded", "duplicate", "evicted")
+
+
+# ------------------------------------------------------------------------------------------ geometry
+def projected_box(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray | None:
+    """The [x, y, w, h] box of ``points`` [M,3] (mm) posed by ``R``, ``t`` and projected with ``K``;
+    None when a point lies at or behind the camera plane (no finite box)."""
+    cam = points @ R.T + t
+    z = cam[:, 2]
+    if not np.all(np.isfinite(cam)) or np.any(z <= 1e-3):
+        return None
+    uv = cam @ K.T
+    uv = uv[:, :2] / z[:, None]
+    lo, hi = uv.min(0), uv.max(0)
+    return np.array([lo[0], lo[1], hi[0] - lo[0], hi[1] - lo[1]], np.float64)
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two [x, y, w, h] boxes."""
+    x0, y0 = max(a[0], b[0]), max(a[1], b[1])
+    x1, y1 = min(a[0] + a[2], b[0] + b[2]), min(a[1] + a[3], b[1] + b[3])
+    inter = max(0.0, x1 - x0) * max(0.0, y1 - y0)
+    union = a[2] * a[3] + b[2] * b[3] - inter
+    return float(inter / union) if union > 0 else 0.0
+
+
+def inside_fraction(box: np.ndarray, width: int, height: int) -> float:
+    """Share of the box's area inside the image (pixel centres at integers: the image spans
+    [-0.5, W - 0.5] x [-0.5, H - 0.5])."""
+    x0, y0 = max(box[0], -0.5), max(box[1], -0.5)
+    x1, y1 = min(box[0] + box[2], width - 0.5), min(box[1] + box[3], height - 0.5)
+    area = box[2] * box[3]
+    return float(max(0.0, x1 - x0) * max(0.0, y1 - y0) / area) if area > 0 else 0.0
+
+
+def interpolate_rotation(Ra: np.ndarray, Rb: np.ndarray, w: float) -> np.ndarray:
+    """The rotation ``w`` of the way from ``Ra`` to ``Rb`` along the geodesic (``w`` in [0, 1])."""
+    rv, _ = cv2.Rodrigues(np.ascontiguousarray(Ra.T @ Rb))
+    step, _ = cv2.Rodrigues(rv * w)
+    return Ra @ step
+
+
+# ---------------------------------------------------------------------------------------------- tracks
+@dataclasses.dataclass
+class Track:
+    track_id: int
+    obj_idx: int  # index into the model's object set
+    obj_id: int
+    R: np.ndarray  # [3,3] last pose, model -> camera
+    t: np.ndarray  # [3] mm
+    box: np.ndarray  # [4] the model's projected box at the last pose
+    score: float  # the score of the detection that started or last re-anchored it
+    confidence: float | None
+    frames: int = 1  # frames it has a pose in
+    since_detection: int = 0  # frames since a detection last confirmed it
+
+
+@dataclasses.dataclass
+class PlannedCrop:
+    obj_idx: int
+    bbox: np.ndarray  # [4] the crop's box: the detection's, or the track's projected box
+    score: float
+    det_index: int | None  # index of the frame's detection; None: a tracked pose (no detection)
+    track: Track | None  # the track it continues (matched or tracked); None: a new detection
+    init: object | None = None  # ValidPose of the start (tracked: the last pose; a detection: its initial_pose)
+
+
+@dataclasses.dataclass
+class Plan:
+    detections: list[PlannedCrop]  # one per detection of the frame, in request order
+    tracked: list[PlannedCrop]  # live tracks without a detection, by track id
+    left: list[Track]  # tracks whose projected box left the image before the frame ran
+    superseded: list[Track] = dataclasses.field(default_factory=list)  # unmatched, their object re-detected
+
+
+class FrameTurn:
+    """One tracking frame's place in its stream's order: :meth:`wait` returns when the tracking frame
+    before it is done; :meth:`release` passes the turn on (once that one is done too)."""
+
+    def __init__(self, prev: asyncio.Future | None, mine: asyncio.Future) -> None:
+        self._prev, self._mine = prev, mine
+
+    async def wait(self) -> None:
+        if self._prev is not None and not self._prev.done():
+            await asyncio.wait({self._prev})  # never cancels the previous frame's future
+
+    def release(self) -> None:
+        prev, mine = self._prev, self._mine
+        self._prev = None
+        if mine.done():
+            return
+        if prev is None or prev.done():
+            mine.set_result(None)
+        else:  # an early failure: the next frame still waits for the one before this
+            prev.add_done_callback(lambda _: mine.done() or mine.set_result(None))
+
+
+class TrackSet:
+    """The tracks of one stream (see the module docstring). ``objects``: the model's object set;
+    ``metrics``: ServiceMetrics (tracks gauge, lost counter) or None."""
+
+    def __init__(self, objects, max_tracks: int, metrics=None, smoothing: float = 1.0) -> None:
+        self.objects = objects
+        self.max_tracks = int(max_tracks)
+        self.metrics = metrics
+        self.smoothing = float(smoothing)
+        self.tracks: dict[int, Track] = {}
+        self.next_id = 1
+        self._tail: asyncio.Future | None = None
+        self._points: dict[int, np.ndarray] = {}
+
+    @classmethod
+    def for_service(cls, service) -> "TrackSet":
+        cfg = service.config
+        return cls(service.engine.objects, cfg.stream_max_tracks, service.metrics, cfg.track_smoothing)
+
+    def turn(self) -> FrameTurn:
+        """The next tracking frame's turn (call in frame order, before the frame starts)."""
+        mine = asyncio.get_running_loop().create_future()
+        turn = FrameTurn(self._tail, mine)
+        self._tail = mine
+        return turn
+
+    def close(self) -> None:
+        """The stream ended: its tracks go."""
+        if self.metrics is not None and self.tracks:
+            self.metrics.tracks.dec(len(self.tracks))
+        self.tracks.clear()
+        self._tail = None
+
+    def points(self, obj_idx: int) -> np.ndarray:
+        if obj_idx not in self._points:
+            pts = np.asarray(self.objects.model_points[obj_idx], np.float64)
+            step = max(1, len(pts) // BOX_POINTS)
+            self._points[obj_idx] = pts[::step]
+        return self._points[obj_idx]
+
+    def box_of(self, obj_idx: int, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray | None:
+        return projected_box(self.points(obj_idx), R, t, K)
+
+    # ------------------------------------------------------------------------------------------- plan
+    def plan(self, parsed, K: np.ndarray, width: int, height: int) -> Plan:
+        """Match the frame's detections to the tracks and list the crops to run (changes nothing)."""
+        from crt6d.service.core import ValidPose  # noqa: PLC0415 - core imports this module
+
+        boxes_now: dict[int, np.ndarray | None] = {
+            tid: self.box_of(tr.obj_idx, tr.R, tr.t, K) for tid, tr in self.tracks.items()
+        }
+        pairs = []
+        for i, (oi, b) in enumerate(zip(parsed.obj_idx, parsed.bboxes)):
+            for tid, tr in self.tracks.items():
+                tb = boxes_now[tid]
+                if tr.obj_idx == oi and tb is not None:
+                    o = iou(b, tb)
+                    if o >= MATCH_IOU:
+                        pairs.append((-o, i, tid))
+        matched: dict[int, int] = {}  # detection -> track id
+        taken: set[int] = set()
+        for _, i, tid in sorted(pairs):
+            if i not in matched and tid not in taken:
+                matched[i], taken = tid, taken | {tid}
+        dets = [
+            PlannedCrop(obj_idx=parsed.obj_idx[i], bbox=np.asarray(parsed.bboxes[i], np.float64),
+                        score=parsed.scores[i], det_index=i, track=self.tracks.get(matched.get(i, -1)),
+                        init=parsed.init[i])
+            for i in range(len(parsed.obj_idx))
+        ]
+        tracked, left, superseded = [], [], []
+        detected_objects = set(parsed.obj_idx)
+        for tid in sorted(self.tracks):
+            if tid in taken:
+                continue
+            tr, box = self.tracks[tid], boxes_now[tid]
+            if tr.obj_idx in detected_objects:
+                superseded.append(tr)
+                continue
+            if box is None or inside_fraction(box, width, height) < MIN_INSIDE:
+                left.append(tr)
+                continue
+            tracked.append(PlannedCrop(obj_idx=tr.obj_idx, bbox=box, score=tr.score, det_index=None, track=tr,
+                                       init=ValidPose(tr.R, tr.t, None)))
+        return Plan(dets, tracked, left, superseded)
+
+    # ----------------------------------------------------------------------------------------- commit
+    def _check(self, crop: PlannedCrop, pose: PoseResult | None, K, width: int, height: int,
+               min_confidence: float) -> tuple[str | None, np.ndarray | None]:
+        """(reason the track ends or None, the pose's projected box)."""
+        if pose is None:
+            return "low_confidence", None
+        R = np.asarray(pose.R, np.float64).reshape(3, 3)
+        t = np.asarray(pose.t, np.float64)
+        box = self.box_of(crop.obj_idx, R, t, K) if np.all(np.isfinite(t)) and np.all(np.isfinite(R)) else None
+        conf = getattr(pose, "confidence", None)
+        if conf is not None and conf < min_confidence:
+            return "low_confidence", box
+        if box is None or t[2] < 1.0:
+            return "implausible", box
+        side = max(box[2], box[3])
+        if min(box[2], box[3]) < MIN_BOX_PX or side > MAX_BOX_IMAGES * max(width, height):
+            return "implausible", box
+        if crop.det_index is None and crop.track is not None:
+            diameter = float(self.objects.diameters[crop.obj_idx])
+            if np.linalg.norm(t - crop.track.t) > MAX_JUMP_DIAMETERS * diameter:
+                return "implausible", box
+        if inside_fraction(box, width, height) < MIN_INSIDE:
+            return "left_image", box
+        return None, box
+
+    def smooth(self, tr: Track, pose: PoseResult) -> None:
+        """A tracked pose in place: ``smoothing`` of the way from the track's last pose to the refined one
+        (rotation along the geodesic), which damps the refiner's frame-to-frame noise and lags the motion."""
+        a = self.smoothing
+        R = np.asarray(pose.R, np.float64).reshape(3, 3)
+        t = np.asarray(pose.t, np.float64)
+        if a >= 1.0 or not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+            return  # (the sanity rule ends a non-finite one)
+        pose.R = interpolate_rotation(tr.R, R, a).reshape(9).tolist()
+        pose.t = ((1.0 - a) * tr.t + a * t).tolist()
+
+    def commit(self, plan: Plan, det_poses: list[PoseResult | None], track_poses: list[PoseResult | None],
+               K: np.ndarray, width: int, height: int,
+               min_confidence: float) -> tuple[list[PoseResult], list[LostTrack]]:
+        """Apply one frame's estimates (``None``: the pose went to ``rejected``). -> (poses in response
+        order, each with its track id, and the tracks that ended)."""
+        lost: list[LostTrack] = []
+
+        def end(tr: Track, reason: str) -> None:
+            if self.tracks.pop(tr.track_id, None) is not None:
+                lost.append(LostTrack(track_id=tr.track_id, obj_id=tr.obj_id, reason=reason))
+                if self.metrics is not None:
+                    self.metrics.tracks.dec()
+                    self.metrics.tracks_lost.labels(reason=reason).inc()
+
+        for tr in plan.left:
+            end(tr, "left_image")
+        for tr in plan.superseded:
+            end(tr, "superseded")
+        out: list[PoseResult] = []
+        detected = {c.track.track_id for c in plan.detections if c.track is not None}  # re-anchored this frame
+        for crop, pose in zip(plan.detections, det_poses):
+            reason, box = self._check(crop, pose, K, width, height, min_confidence)
+            tr = crop.track
+            if tr is None:  # a new object instance
+                if pose is None:  # rejected (options.min_confidence): no track to start
+                    continue
+                if len(self.tracks) >= self.max_tracks:  # make room: the longest-unconfirmed other track
+                    stale = [t for t in self.tracks.values() if t.track_id not in detected and t.since_detection > 0]
+                    if stale:
+                        end(max(stale, key=lambda t: (t.since_detection, -t.track_id)), "evicted")
+                if len(self.tracks) >= self.max_tracks:
+                    pose.warnings = [*(pose.warnings or []), f"not tracked: the stream holds its limit of "
+                                     f"{self.max_tracks} tracks (server setting stream_max_tracks)"]
+                    out.append(pose)
+                    continue
+                tr = Track(self.next_id, crop.obj_idx, int(self.objects.obj_ids[crop.obj_idx]), np.eye(3),
+                           np.zeros(3), crop.bbox, crop.score, None, frames=0)
+                self.next_id += 1
+                self.tracks[tr.track_id] = tr
+                if self.metrics is not None:
+                    self.metrics.tracks.inc()
+            self._apply(tr, pose, box, crop.score, detection=True)
+            detected.add(tr.track_id)  # (a new track)
+            if pose is not None:
+                pose.track_id = tr.track_id
+                out.append(pose)
+            if reason is not None:
+                end(tr, reason)
+        for crop, pose in zip(plan.tracked, track_poses):
+            tr = crop.track
+            if pose is not None:
+                self.smooth(tr, pose)
+            reason, box = self._check(crop, pose, K, width, height, min_confidence)
+            if pose is not None:
+                pose.track_id = tr.track_id
+                if hasattr(pose, "detection"):
+                    pose.detection = 0  # no detection of this frame: the track id names it
+                out.append(pose)
+            if tr.track_id not in self.tracks:  # evicted for a new detection of this frame
+                continue
+            self._apply(tr, pose, box, tr.score, detection=False)
+            if reason is not None:
+                end(tr, reason)
+        # one instance, two tracks: the one a detection confirmed more recently stays
+        live = sorted(self.tracks.values(), key=lambda tr: (tr.since_detection, -tr.track_id))
+        for i, keep in enumerate(live):
+            if keep.track_id not in self.tracks:
+                continue
+            for other in live[i + 1:]:
+                if other.track_id not in self.tracks or other.obj_idx != keep.obj_idx:
+                    continue
+                if keep.track_id in detected and other.track_id in detected:
+                    continue  # two detections of one object in one frame: the caller says two instances
+                if iou(keep.box, other.box) >= DUPLICATE_IOU:
+                    end(other, "duplicate")
+        return out, lost
+
+    @staticmethod
+    def _apply(tr: Track, pose: PoseResult | None, box: np.ndarray | None, score: float, detection: bool) -> None:
+        if pose is not None:
+            tr.R = np.asarray(pose.R, np.float64).reshape(3, 3)
+            tr.t = np.asarray(pose.t, np.float64)
+            tr.confidence = getattr(pose, "confidence", None)
+        if box is not None:
+            tr.box = box
+        tr.score = score
+        tr.frames += 1
+        tr.since_detection = 0 if detection else tr.since_detection + 1
+
+
+# ------------------------------------------------------------------------------------- the frame path
+def track_min_confidence(options, default: float) -> float:
+    v = options.track_min_confidence
+    if v is None:
+        return float(default)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not 0 <= v <= 1:
+        raise InvalidOption(f"must be a number in [0, 1], got {v!r}", field="options.track_min_confidence")
+    return float(v)
+
+
+def _decode_checked(service, request, parsed) -> np.ndarray:
+    """Decode thread: the image, and the frame's detection boxes checked against its size."""
+    from crt6d.service.core import check_bbox_in_image  # noqa: PLC0415 - core imports this module
+
+    cfg = service.config
+    image = decode_image(request.image, max_bytes=cfg.max_image_bytes, max_pixels=cfg.max_image_pixels)
+    h, w = image.shape[:2]
+    for i, b in enumerate(parsed.bboxes):
+        check_bbox_in_image(b, w, h, f"detections[{i}].bbox")
+    return image
+
+
+async def _run_group(service, request, parsed, crops: list[PlannedCrop], n_iter: int,
+                     image_input: ImageInput) -> EstimateResult | None:
+    """Run ``crops`` as one request of the core (they batch with everything else)."""
+    if not crops:
+        return None
+    sub = copy.copy(parsed)  # keeps K, deadline and every other per-request setting
+    sub.n_iter = n_iter
+    sub.obj_idx = [c.obj_idx for c in crops]
+    sub.bboxes = np.stack([c.bbox for c in crops])
+    sub.scores = [c.score for c in crops]
+    sub.init = [c.init for c in crops]
+    req = dataclasses.replace(
+        request, image=image_input,
+        detections=[DetectionInput(obj_id=int(service.engine.objects.obj_ids[c.obj_idx]), bbox=c.bbox.tolist(),
+                                   score=c.score) for c in crops],
+    )
+    reservation = service.batcher.reserve(len(crops))
+    try:  # the raw image "decodes" at once; stage metrics count from here, not from the turn's wait
+        return await service._decode_and_run(req, request.options, sub, reservation, time.monotonic())
+    finally:
+        reservation.release()
+
+
+def _by_detection(result: EstimateResult | None, n: int) -> list[PoseResult | None]:
+    """The group's poses by its crop index (a pose in ``rejected`` is None)."""
+    if result is None:
+        return [None] * n
+    out: list[PoseResult | None] = [None] * n
+    rejected = {getattr(r, "detection", -1) for r in getattr(result, "rejected", None) or ()}
+    poses = iter(result.poses)
+    for i in range(n):
+        if i in rejected:
+            continue
+        out[i] = next(poses, None)
+    return out
+
+
+async def run_tracked(service, request, parsed, turn: FrameTurn, tracks: TrackSet, started: float) -> EstimateResult:
+    """One tracking frame (see the module docstring); ``parsed``: the core's validated request."""
+    opts = request.options
+    cfg = service.config
+    min_conf = track_min_confidence(opts, cfg.track_min_confidence)
+    n_det = parsed.n_iter
+    n_track = parsed.n_iter if opts.iterations is not None else min(cfg.track_iterations, service.max_iterations)
+    image = await service.offload(_decode_checked, service, request, parsed)
+    decoded = time.monotonic()
+    await turn.wait()
+    if parsed.deadline is not None and time.monotonic() >= parsed.deadline:
+        raise DeadlineExceeded("deadline expired while the stream's previous tracking frame ran")
+    h, w = image.shape[:2]
+    plan = tracks.plan(parsed, parsed.K, w, h)
+    raw = ImageInput(raw_rgb=np.ascontiguousarray(image).reshape(-1), raw_width=w, raw_height=h)
+    tasks = [asyncio.ensure_future(_run_group(service, request, parsed, plan.detections, n_det, raw)),
+             asyncio.ensure_future(_run_group(service, request, parsed, plan.tracked, n_track, raw))]
+    try:
+        await asyncio.wait(tasks)
+    finally:
+        for task in tasks:
+            task.cancel()  # no-op when done; a cancelled frame stops both groups
+    groups = [task.exception() or task.result() for task in tasks]
+    for g, res in enumerate(groups):
+        if isinstance(res, BaseException):
+            if g == 1 and isinstance(res, NonFinitePose) and res.field.startswith("detections["):
+                i = int(res.field[len("detections["):].split("]")[0])
+                tr = plan.tracked[i].track
+                raise NonFinitePose(f"the model's estimate for track {tr.track_id} (obj_id {tr.obj_id}) is not "
+                                    "finite; the tracks are kept", field=f"tracks[{tr.track_id}]") from None
+            raise res
+    det_res, track_res = groups
+    poses, lost = tracks.commit(plan, _by_detection(det_res, len(plan.detections)),
+                                _by_detection(track_res, len(plan.tracked)), parsed.K, w, h, min_conf)
+    done = [r for r in groups if r is not None]
+    rejected = list(getattr(det_res, "rejected", None) or []) if det_res is not None else []
+    timing = Timing(
+        decode_ms=(decoded - started) * 1e3,
+        queue_ms=max((r.timing.queue_ms for r in done), default=0.0),
+        compute_ms=max((r.timing.compute_ms for r in done), default=0.0),
+        total_ms=(time.monotonic() - started) * 1e3,
+    )
+    result = EstimateResult(poses=poses, timing=timing, model=service.engine.info, request_id=request.request_id,
+                            frame_id=request.frame_id, lost_tracks=lost)
+    if rejected and hasattr(result, "rejected"):
+        result.rejected = rejected
+    return result
