@@ -84,6 +84,11 @@ class ServiceConfig(BaseSettings):
         "one that it takes each frame (1 = the refined pose; lower damps the refiner's frame-to-frame noise and "
         "lags the motion)",
     )
+    track_on_detection: Literal["continue", "reanchor", "best"] = Field(
+        "best", description="tracking: a detection that matches a live track continues it from its last pose in the "
+        "detection's box (continue), is estimated afresh from the coarse head (reanchor), or both and the more "
+        "confident pose stays (best; without a verification head it is continue)",
+    )
     grpc_max_concurrent_rpcs: int = Field(
         64, ge=1, description="gRPC calls (streams included) served at once; more get RESOURCE_EXHAUSTED"
     )

@@ -10,14 +10,17 @@ tracking frame (``options.track`` true) is estimated by :func:`run_tracked`:
    before it is done);
 3. the plan (:meth:`TrackSet.plan`, pure): each detection of the frame is matched to a live track of
    the same object by box overlap (greedy, IoU of the detection box and the track's box projected with
-   this frame's K, at least :data:`MATCH_IOU`); a matched track is re-anchored on the detection (the pose
-   runs from the coarse head, or from the detection's ``initial_pose``, as in any request); an unmatched
-   one starts a new track. A frame's detections of an object stand for every instance of it in view: the
+   this frame's K, at least :data:`MATCH_IOU`); a matched track goes on under its id, its pose by the
+   ``track_on_detection`` setting: refined from its last pose in the detection's box (``continue``),
+   estimated afresh from the coarse head (``reanchor``), or both and the more confident pose stays
+   (``best``, the default; ``continue`` without a verification head). A detection with its own
+   ``initial_pose`` starts from that. An unmatched detection starts a new track. A frame's detections of an object stand for every instance of it in view: the
    object's tracks that none of them matched end (``superseded``). Every other live track is refined from
    its last pose (the ``initial_pose`` path) in the box of its model projected with that pose, unless
    that box has left the image;
-4. the crops run in two groups that batch together: detections with ``options.iterations`` (default
-   all), tracked poses with ``options.iterations`` or, unset, the server's ``track_iterations``;
+4. the crops run in groups that batch together: detections (and, with ``best``, their tracks'
+   continuations) with ``options.iterations`` (default all), tracked poses with ``options.iterations``
+   or, unset, the server's ``track_iterations``;
 5. the update (:meth:`TrackSet.commit`) moves each tracked pose ``track_smoothing`` of the way from its
    last pose to the refined one (:meth:`TrackSet.smooth`; 1, the default, takes the refined pose),
    applies the rules below, numbers new tracks (ids > 0, never reused within a stream)
@@ -131,7 +134,7 @@ class Track:
     R: np.ndarray  # [3,3] last pose, model -> camera
     t: np.ndarray  # [3] mm
     box: np.ndarray  # [4] the model's projected box at the last pose
-    score: float  # the score of the detection that started or last re-anchored it
+    score: float  # the score of the detection that started or last confirmed it
     confidence: float | None
     frames: int = 1  # frames it has a pose in
     since_detection: int = 0  # frames since a detection last confirmed it
@@ -153,6 +156,8 @@ class Plan:
     tracked: list[PlannedCrop]  # live tracks without a detection, by track id
     left: list[Track]  # tracks whose projected box left the image before the frame ran
     superseded: list[Track] = dataclasses.field(default_factory=list)  # unmatched, their object re-detected
+    #: ``best``: a matched detection's second hypothesis, its track's last pose in the detection's box
+    alternates: list[PlannedCrop] = dataclasses.field(default_factory=list)
 
 
 class FrameTurn:
@@ -181,11 +186,15 @@ class TrackSet:
     """The tracks of one stream (see the module docstring). ``objects``: the model's object set;
     ``metrics``: ServiceMetrics (tracks gauge, lost counter) or None."""
 
-    def __init__(self, objects, max_tracks: int, metrics=None, smoothing: float = 1.0) -> None:
+    def __init__(self, objects, max_tracks: int, metrics=None, smoothing: float = 1.0,
+                 on_detection: str = "continue") -> None:
+        if on_detection not in ("continue", "reanchor", "best"):
+            raise ValueError(f"on_detection must be continue, reanchor or best, got {on_detection!r}")
         self.objects = objects
         self.max_tracks = int(max_tracks)
         self.metrics = metrics
         self.smoothing = float(smoothing)
+        self.on_detection = on_detection
         self.tracks: dict[int, Track] = {}
         self.next_id = 1
         self._tail: asyncio.Future | None = None
@@ -194,7 +203,10 @@ class TrackSet:
     @classmethod
     def for_service(cls, service) -> "TrackSet":
         cfg = service.config
-        return cls(service.engine.objects, cfg.stream_max_tracks, service.metrics, cfg.track_smoothing)
+        mode = cfg.track_on_detection
+        if mode == "best" and not service.engine.info.confidence:
+            mode = "continue"  # no confidence to choose by
+        return cls(service.engine.objects, cfg.stream_max_tracks, service.metrics, cfg.track_smoothing, mode)
 
     def turn(self) -> FrameTurn:
         """The next tracking frame's turn (call in frame order, before the frame starts)."""
@@ -241,12 +253,18 @@ class TrackSet:
         for _, i, tid in sorted(pairs):
             if i not in matched and tid not in taken:
                 matched[i], taken = tid, taken | {tid}
-        dets = [
-            PlannedCrop(obj_idx=parsed.obj_idx[i], bbox=np.asarray(parsed.bboxes[i], np.float64),
-                        score=parsed.scores[i], det_index=i, track=self.tracks.get(matched.get(i, -1)),
-                        init=parsed.init[i])
-            for i in range(len(parsed.obj_idx))
-        ]
+        dets, alternates = [], []
+        for i in range(len(parsed.obj_idx)):
+            tr = self.tracks.get(matched.get(i, -1))
+            crop = PlannedCrop(obj_idx=parsed.obj_idx[i], bbox=np.asarray(parsed.bboxes[i], np.float64),
+                               score=parsed.scores[i], det_index=i, track=tr, init=parsed.init[i])
+            if tr is not None and crop.init is None and self.on_detection != "reanchor":
+                last = ValidPose(tr.R, tr.t, None)
+                if self.on_detection == "continue":
+                    crop.init = last
+                else:  # best: the coarse estimate here, the continuation beside it
+                    alternates.append(dataclasses.replace(crop, init=last))
+            dets.append(crop)
         tracked, left, superseded = [], [], []
         detected_objects = set(parsed.obj_idx)
         for tid in sorted(self.tracks):
@@ -261,7 +279,7 @@ class TrackSet:
                 continue
             tracked.append(PlannedCrop(obj_idx=tr.obj_idx, bbox=box, score=tr.score, det_index=None, track=tr,
                                        init=ValidPose(tr.R, tr.t, None)))
-        return Plan(dets, tracked, left, superseded)
+        return Plan(dets, tracked, left, superseded, alternates)
 
     # ----------------------------------------------------------------------------------------- commit
     def _check(self, crop: PlannedCrop, pose: PoseResult | None, K, width: int, height: int,
@@ -434,6 +452,24 @@ async def _run_group(service, request, parsed, crops: list[PlannedCrop], n_iter:
         reservation.release()
 
 
+def choose(det_poses: list[PoseResult | None], alternates: list[PlannedCrop],
+           alt_poses: list[PoseResult | None]) -> set[int]:
+    """``best``: per matched detection, keep the more confident of its fresh estimate and its track's
+    continuation (in place in ``det_poses``; a tie keeps the fresh one). -> detections whose pose is the
+    continuation."""
+    taken = set()
+    for crop, alt in zip(alternates, alt_poses):
+        i = crop.det_index
+        fresh = det_poses[i]
+        if alt is None or alt.confidence is None:
+            continue
+        if fresh is None or fresh.confidence is None or alt.confidence > fresh.confidence:
+            alt.detection = fresh.detection if fresh is not None else i
+            det_poses[i] = alt
+            taken.add(i)
+    return taken
+
+
 def _by_detection(result: EstimateResult | None, n: int) -> list[PoseResult | None]:
     """The group's poses by its crop index (a pose in ``rejected`` is None)."""
     if result is None:
@@ -464,13 +500,16 @@ async def run_tracked(service, request, parsed, turn: FrameTurn, tracks: TrackSe
     plan = tracks.plan(parsed, parsed.K, w, h)
     raw = ImageInput(raw_rgb=np.ascontiguousarray(image).reshape(-1), raw_width=w, raw_height=h)
     tasks = [asyncio.ensure_future(_run_group(service, request, parsed, plan.detections, n_det, raw)),
-             asyncio.ensure_future(_run_group(service, request, parsed, plan.tracked, n_track, raw))]
+             asyncio.ensure_future(_run_group(service, request, parsed, plan.tracked, n_track, raw)),
+             asyncio.ensure_future(_run_group(service, request, parsed, plan.alternates, n_det, raw))]
     try:
         await asyncio.wait(tasks)
     finally:
         for task in tasks:
-            task.cancel()  # no-op when done; a cancelled frame stops both groups
+            task.cancel()  # no-op when done; a cancelled frame stops every group
     groups = [task.exception() or task.result() for task in tasks]
+    if isinstance(groups[2], NonFinitePose):
+        groups[2] = None  # a continuation that is not finite loses to the fresh estimate
     for g, res in enumerate(groups):
         if isinstance(res, BaseException):
             if g == 1 and isinstance(res, NonFinitePose) and res.field.startswith("detections["):
@@ -479,11 +518,14 @@ async def run_tracked(service, request, parsed, turn: FrameTurn, tracks: TrackSe
                 raise NonFinitePose(f"the model's estimate for track {tr.track_id} (obj_id {tr.obj_id}) is not "
                                     "finite; the tracks are kept", field=f"tracks[{tr.track_id}]") from None
             raise res
-    det_res, track_res = groups
-    poses, lost = tracks.commit(plan, _by_detection(det_res, len(plan.detections)),
-                                _by_detection(track_res, len(plan.tracked)), parsed.K, w, h, min_conf)
+    det_res, track_res, alt_res = groups
+    det_poses = _by_detection(det_res, len(plan.detections))
+    continued = choose(det_poses, plan.alternates, _by_detection(alt_res, len(plan.alternates)))
+    poses, lost = tracks.commit(plan, det_poses, _by_detection(track_res, len(plan.tracked)), parsed.K, w, h,
+                                min_conf)
     done = [r for r in groups if r is not None]
     rejected = list(getattr(det_res, "rejected", None) or []) if det_res is not None else []
+    rejected = [r for r in rejected if getattr(r, "detection", -1) not in continued]
     timing = Timing(
         decode_ms=(decoded - started) * 1e3,
         queue_ms=max((r.timing.queue_ms for r in done), default=0.0),

@@ -55,6 +55,13 @@ class ScriptedEngine:
         self.entered = threading.Event()
         self.runs = {"tracked": 0, "detected": 0}
         self.iterations: list[int] = []
+        self.confidence: dict[str, float] | None = None  # by start mode: a scripted verification head
+
+    @property
+    def info(self):
+        import dataclasses
+
+        return dataclasses.replace(self._engine.info, confidence=self.confidence is not None)
 
     def __getattr__(self, name):
         return getattr(self._engine, name)
@@ -76,8 +83,11 @@ class ScriptedEngine:
                 self.runs["detected"] += 1
             self.iterations.append(int(j.n_iter))
             n = int(j.n_iter) + 1
+            conf = None
+            if self.confidence is not None:
+                conf = np.full(n, self.confidence["tracked" if j.init_R is not None else "detected"])
             out.append(CropResult(R=np.repeat(R[None], n, 0), t=np.repeat(t[None], n, 0), kp2d=None, queue_s=0.0,
-                                  compute_s=0.001, batch_size=len(jobs)))
+                                  compute_s=0.001, batch_size=len(jobs), confidence=conf))
         return out, BatchTiming(0.0, 0.0, 0.001)
 
 
@@ -205,7 +215,7 @@ def test_new_object_mid_stream_and_redetection_keeps_the_track(engine):
             frame(2),
             frame(3, [(2, [200, 100, 60, 60])]),  # a new object
             frame(4),
-            frame(5, [(1, [42, 41, 80, 80])]),  # object 1 again, on its track's box: re-anchors track 1
+            frame(5, [(1, [42, 41, 80, 80])]),  # object 1 again, on its track's box: continues track 1
             frame(6, [(1, [42, 41, 80, 80]), (2, [200, 100, 60, 60])], iterations=2),
         ])
 
@@ -286,7 +296,49 @@ def test_smoothing_on_the_stream(engine):
     ts = [poses(r)[0][2] for r in out]
     for k in (1, 2):
         np.testing.assert_allclose(ts[k] - ts[k - 1], 0.5 * eng.step, atol=1e-6)
-    np.testing.assert_allclose(ts[3], ts[0], atol=1e-6)  # re-anchored on the same box: the detection's pose
+    np.testing.assert_allclose(ts[3] - ts[2], eng.step, atol=1e-6)  # a detection's continuation is taken whole
+
+
+def _redetect(eng, cfg):
+    """Object 1 detected on frame 1, tracked on 2 and 3 (4 mm a step), detected again on its box on frame 4:
+    -> (x of its pose per frame, its track id per frame, crops run per start mode)."""
+    eng.step = np.array([4.0, 0.0, 0.0])
+
+    async def body(stub, svc):
+        return await collect(stub, [frame(1, [(1, [110, 70, 100, 100])]), frame(2), frame(3),
+                                    frame(4, [(1, [110, 70, 100, 100])])])
+
+    out = serve(eng, cfg, body)
+    return ([float(poses(r)[0][2][0]) for r in out], [poses(r)[0][1] for r in out], dict(eng.runs))
+
+
+@pytest.mark.parametrize("mode", ["continue", "best"])
+def test_a_redetection_continues_the_track_from_its_last_pose(engine, mode):
+    """continue (and best without a confidence): frame 4's detection refines the track's last pose in its box."""
+    eng = ScriptedEngine(engine)
+    xs, ids, runs = _redetect(eng, _config(track_on_detection=mode))
+    assert ids == [1, 1, 1, 1]
+    assert np.allclose(np.diff(xs), 4.0)  # frame 4 went on from frame 3's pose
+    assert runs == {"detected": 1, "tracked": 3}
+
+
+def test_reanchor_estimates_a_redetection_afresh(engine):
+    eng = ScriptedEngine(engine)
+    xs, ids, runs = _redetect(eng, _config(track_on_detection="reanchor"))
+    assert ids == [1, 1, 1, 1]
+    assert xs[3] == pytest.approx(xs[0]) and xs[2] == pytest.approx(xs[0] + 8.0)  # the coarse pose again
+    assert runs == {"detected": 2, "tracked": 2}
+
+
+@pytest.mark.parametrize("tracked_conf, fresh_wins", [(0.9, False), (0.2, True)])
+def test_best_keeps_the_more_confident_hypothesis(engine, tracked_conf, fresh_wins):
+    """best with a verification head: both the fresh estimate and the continuation run; the more confident stays."""
+    eng = ScriptedEngine(engine)
+    eng.confidence = {"tracked": tracked_conf, "detected": 0.5}
+    xs, ids, runs = _redetect(eng, _config(track_on_detection="best"))
+    assert ids == [1, 1, 1, 1]
+    assert runs == {"detected": 2, "tracked": 3}  # frame 4 ran both hypotheses
+    assert xs[3] == pytest.approx(xs[0] if fresh_wins else xs[0] + 12.0)
 
 
 def test_bad_frame_in_the_middle_keeps_the_tracks(engine):
