@@ -89,6 +89,11 @@ class ServiceConfig(BaseSettings):
         "detection's box (continue), is estimated afresh from the coarse head (reanchor), or both and the more "
         "confident pose stays (best; without a verification head it is continue)",
     )
+    track_refresh: int = Field(
+        0, ge=0, description="tracking: every N-th frame a tracked pose without a detection also gets a fresh "
+        "estimate in its projected box (coarse head, all iterations) and the more confident of the two stays "
+        "(0 = never; needs a verification head)",
+    )
     grpc_max_concurrent_rpcs: int = Field(
         64, ge=1, description="gRPC calls (streams included) served at once; more get RESOURCE_EXHAUSTED"
     )

@@ -17,7 +17,8 @@ tracking frame (``options.track`` true) is estimated by :func:`run_tracked`:
    ``initial_pose`` starts from that. An unmatched detection starts a new track. A frame's detections of an object stand for every instance of it in view: the
    object's tracks that none of them matched end (``superseded``). Every other live track is refined from
    its last pose (the ``initial_pose`` path) in the box of its model projected with that pose, unless
-   that box has left the image;
+   that box has left the image; with ``track_refresh`` N (and a verification head) every N-th frame
+   of a track also runs a fresh estimate in that box, and the more confident pose stays;
 4. the crops run in groups that batch together: detections (and, with ``best``, their tracks'
    continuations) with ``options.iterations`` (default all), tracked poses with ``options.iterations``
    or, unset, the server's ``track_iterations``;
@@ -138,6 +139,7 @@ class Track:
     confidence: float | None
     frames: int = 1  # frames it has a pose in
     since_detection: int = 0  # frames since a detection last confirmed it
+    since_fresh: int = 0  # frames since its pose last came from a fresh estimate (a detection or a refresh)
 
 
 @dataclasses.dataclass
@@ -158,6 +160,8 @@ class Plan:
     superseded: list[Track] = dataclasses.field(default_factory=list)  # unmatched, their object re-detected
     #: ``best``: a matched detection's second hypothesis, its track's last pose in the detection's box
     alternates: list[PlannedCrop] = dataclasses.field(default_factory=list)
+    #: ``track_refresh``: a fresh estimate beside a tracked pose, (its index in ``tracked``, the crop)
+    refresh: list[tuple[int, PlannedCrop]] = dataclasses.field(default_factory=list)
 
 
 class FrameTurn:
@@ -187,7 +191,7 @@ class TrackSet:
     ``metrics``: ServiceMetrics (tracks gauge, lost counter) or None."""
 
     def __init__(self, objects, max_tracks: int, metrics=None, smoothing: float = 1.0,
-                 on_detection: str = "continue") -> None:
+                 on_detection: str = "continue", refresh: int = 0) -> None:
         if on_detection not in ("continue", "reanchor", "best"):
             raise ValueError(f"on_detection must be continue, reanchor or best, got {on_detection!r}")
         self.objects = objects
@@ -195,6 +199,7 @@ class TrackSet:
         self.metrics = metrics
         self.smoothing = float(smoothing)
         self.on_detection = on_detection
+        self.refresh = int(refresh)
         self.tracks: dict[int, Track] = {}
         self.next_id = 1
         self._tail: asyncio.Future | None = None
@@ -203,10 +208,11 @@ class TrackSet:
     @classmethod
     def for_service(cls, service) -> "TrackSet":
         cfg = service.config
-        mode = cfg.track_on_detection
-        if mode == "best" and not service.engine.info.confidence:
-            mode = "continue"  # no confidence to choose by
-        return cls(service.engine.objects, cfg.stream_max_tracks, service.metrics, cfg.track_smoothing, mode)
+        mode, refresh = cfg.track_on_detection, cfg.track_refresh
+        if not service.engine.info.confidence:  # no confidence to choose by
+            mode, refresh = ("continue" if mode == "best" else mode), 0
+        return cls(service.engine.objects, cfg.stream_max_tracks, service.metrics, cfg.track_smoothing, mode,
+                   refresh)
 
     def turn(self) -> FrameTurn:
         """The next tracking frame's turn (call in frame order, before the frame starts)."""
@@ -265,7 +271,7 @@ class TrackSet:
                 else:  # best: the coarse estimate here, the continuation beside it
                     alternates.append(dataclasses.replace(crop, init=last))
             dets.append(crop)
-        tracked, left, superseded = [], [], []
+        tracked, left, superseded, refresh = [], [], [], []
         detected_objects = set(parsed.obj_idx)
         for tid in sorted(self.tracks):
             if tid in taken:
@@ -277,9 +283,12 @@ class TrackSet:
             if box is None or inside_fraction(box, width, height) < MIN_INSIDE:
                 left.append(tr)
                 continue
-            tracked.append(PlannedCrop(obj_idx=tr.obj_idx, bbox=box, score=tr.score, det_index=None, track=tr,
-                                       init=ValidPose(tr.R, tr.t, None)))
-        return Plan(dets, tracked, left, superseded, alternates)
+            crop = PlannedCrop(obj_idx=tr.obj_idx, bbox=box, score=tr.score, det_index=None, track=tr,
+                               init=ValidPose(tr.R, tr.t, None))
+            if self.refresh > 0 and tr.since_fresh + 1 >= self.refresh:
+                refresh.append((len(tracked), dataclasses.replace(crop, init=None)))
+            tracked.append(crop)
+        return Plan(dets, tracked, left, superseded, alternates, refresh)
 
     # ----------------------------------------------------------------------------------------- commit
     def _check(self, crop: PlannedCrop, pose: PoseResult | None, K, width: int, height: int,
@@ -319,9 +328,10 @@ class TrackSet:
 
     def commit(self, plan: Plan, det_poses: list[PoseResult | None], track_poses: list[PoseResult | None],
                K: np.ndarray, width: int, height: int,
-               min_confidence: float) -> tuple[list[PoseResult], list[LostTrack]]:
-        """Apply one frame's estimates (``None``: the pose went to ``rejected``). -> (poses in response
-        order, each with its track id, and the tracks that ended)."""
+               min_confidence: float, fresh: set[int] = frozenset()) -> tuple[list[PoseResult], list[LostTrack]]:
+        """Apply one frame's estimates (``None``: the pose went to ``rejected``; ``fresh``: indices of
+        ``track_poses`` that are a refresh's fresh estimate). -> (poses in response order, each with its
+        track id, and the tracks that ended)."""
         lost: list[LostTrack] = []
 
         def end(tr: Track, reason: str) -> None:
@@ -365,9 +375,9 @@ class TrackSet:
                 out.append(pose)
             if reason is not None:
                 end(tr, reason)
-        for crop, pose in zip(plan.tracked, track_poses):
+        for k, (crop, pose) in enumerate(zip(plan.tracked, track_poses)):
             tr = crop.track
-            if pose is not None:
+            if pose is not None and k not in fresh:
                 self.smooth(tr, pose)
             reason, box = self._check(crop, pose, K, width, height, min_confidence)
             if pose is not None:
@@ -378,6 +388,8 @@ class TrackSet:
             if tr.track_id not in self.tracks:  # evicted for a new detection of this frame
                 continue
             self._apply(tr, pose, box, tr.score, detection=False)
+            if k in fresh or any(j == k for j, _ in plan.refresh):
+                tr.since_fresh = 0  # a refresh ran (whichever pose stayed)
             if reason is not None:
                 end(tr, reason)
         # one instance, two tracks: the one a detection confirmed more recently stays
@@ -405,6 +417,7 @@ class TrackSet:
         tr.score = score
         tr.frames += 1
         tr.since_detection = 0 if detection else tr.since_detection + 1
+        tr.since_fresh = 0 if detection else tr.since_fresh + 1
 
 
 # ------------------------------------------------------------------------------------- the frame path
@@ -470,6 +483,21 @@ def choose(det_poses: list[PoseResult | None], alternates: list[PlannedCrop],
     return taken
 
 
+def choose_refresh(track_poses: list[PoseResult | None], refresh: list[tuple[int, PlannedCrop]],
+                   fresh_poses: list[PoseResult | None]) -> set[int]:
+    """``track_refresh``: per refreshed track, keep the more confident of its continuation and the fresh
+    estimate (in place in ``track_poses``; a tie keeps the continuation). -> indices now fresh."""
+    taken = set()
+    for (k, _), new in zip(refresh, fresh_poses):
+        cont = track_poses[k]
+        if new is None or new.confidence is None:
+            continue
+        if cont is None or cont.confidence is None or new.confidence > cont.confidence:
+            track_poses[k] = new
+            taken.add(k)
+    return taken
+
+
 def _by_detection(result: EstimateResult | None, n: int) -> list[PoseResult | None]:
     """The group's poses by its crop index (a pose in ``rejected`` is None)."""
     if result is None:
@@ -501,15 +529,17 @@ async def run_tracked(service, request, parsed, turn: FrameTurn, tracks: TrackSe
     raw = ImageInput(raw_rgb=np.ascontiguousarray(image).reshape(-1), raw_width=w, raw_height=h)
     tasks = [asyncio.ensure_future(_run_group(service, request, parsed, plan.detections, n_det, raw)),
              asyncio.ensure_future(_run_group(service, request, parsed, plan.tracked, n_track, raw)),
-             asyncio.ensure_future(_run_group(service, request, parsed, plan.alternates, n_det, raw))]
+             asyncio.ensure_future(_run_group(service, request, parsed, plan.alternates, n_det, raw)),
+             asyncio.ensure_future(_run_group(service, request, parsed, [c for _, c in plan.refresh], n_det, raw))]
     try:
         await asyncio.wait(tasks)
     finally:
         for task in tasks:
             task.cancel()  # no-op when done; a cancelled frame stops every group
     groups = [task.exception() or task.result() for task in tasks]
-    if isinstance(groups[2], NonFinitePose):
-        groups[2] = None  # a continuation that is not finite loses to the fresh estimate
+    for g in (2, 3):
+        if isinstance(groups[g], NonFinitePose):
+            groups[g] = None  # a second hypothesis that is not finite loses to the first
     for g, res in enumerate(groups):
         if isinstance(res, BaseException):
             if g == 1 and isinstance(res, NonFinitePose) and res.field.startswith("detections["):
@@ -518,11 +548,12 @@ async def run_tracked(service, request, parsed, turn: FrameTurn, tracks: TrackSe
                 raise NonFinitePose(f"the model's estimate for track {tr.track_id} (obj_id {tr.obj_id}) is not "
                                     "finite; the tracks are kept", field=f"tracks[{tr.track_id}]") from None
             raise res
-    det_res, track_res, alt_res = groups
+    det_res, track_res, alt_res, fresh_res = groups
     det_poses = _by_detection(det_res, len(plan.detections))
     continued = choose(det_poses, plan.alternates, _by_detection(alt_res, len(plan.alternates)))
-    poses, lost = tracks.commit(plan, det_poses, _by_detection(track_res, len(plan.tracked)), parsed.K, w, h,
-                                min_conf)
+    track_poses = _by_detection(track_res, len(plan.tracked))
+    fresh = choose_refresh(track_poses, plan.refresh, _by_detection(fresh_res, len(plan.refresh)))
+    poses, lost = tracks.commit(plan, det_poses, track_poses, parsed.K, w, h, min_conf, fresh)
     done = [r for r in groups if r is not None]
     rejected = list(getattr(det_res, "rejected", None) or []) if det_res is not None else []
     rejected = [r for r in rejected if getattr(r, "detection", -1) not in continued]

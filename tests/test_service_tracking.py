@@ -568,3 +568,34 @@ def test_every_end_reason_is_documented():
     proto = (root / "proto" / "crt6d" / "v1" / "pose.proto").read_text()
     for reason in REASONS:
         assert f"| `{reason}` |" in doc and f'"{reason}"' in proto, reason
+
+
+@pytest.mark.parametrize("tracked_conf, refreshed", [(0.2, True), (0.9, False)])
+def test_refresh_runs_a_fresh_estimate_every_nth_frame(engine, tracked_conf, refreshed):
+    """--track-refresh 2: the second frame of a track also runs a fresh estimate in its projected box; the
+    more confident pose stays, and the count starts again from there."""
+    eng = ScriptedEngine(engine)
+    eng.step = np.array([4.0, 0.0, 0.0])
+    eng.confidence = {"tracked": tracked_conf, "detected": 0.5}
+
+    async def body(stub, svc):
+        return await collect(stub, [frame(1, [(1, [110, 70, 100, 100])]), frame(2), frame(3), frame(4), frame(5)])
+
+    out = serve(eng, _config(track_refresh=2), body)
+    xs = [float(poses(r)[0][2][0]) for r in out]
+    assert [poses(r)[0][1] for r in out] == [1] * 5
+    assert eng.runs == {"detected": 3, "tracked": 4}  # fresh estimates on frames 3 and 5
+    steps = np.diff(xs)
+    assert steps[0] == pytest.approx(4.0) and steps[2] == pytest.approx(4.0)  # frames 2 and 4: continuations
+    assert (abs(steps[1] - 4.0) > 1e-3) == refreshed  # frame 3: the fresh pose only when it is more confident
+
+
+def test_refresh_needs_a_confidence(engine):
+    eng = ScriptedEngine(engine)
+    eng.step = np.array([4.0, 0.0, 0.0])
+
+    async def body(stub, svc):
+        return await collect(stub, [frame(1, [(1, [110, 70, 100, 100])]), frame(2), frame(3), frame(4)])
+
+    serve(eng, _config(track_refresh=1), body)
+    assert eng.runs == {"detected": 1, "tracked": 3}  # no head: nothing to choose by, no fresh estimates
