@@ -14,6 +14,8 @@ real sequence; skipped when absent). Runs, each one gRPC stream over the sequenc
   ``--real-box-every``-th frame (real), ``options.iterations`` N for the tracked poses (``--iterations``);
 * ``track 1 it, min conf C``: one step, ``options.track_min_confidence`` C (``--min-confidence C ...``;
   with a checkpoint that has a verification head);
+* ``track 1 it from the true first poses`` (``--from-truth``): one step, the first frame's detections
+  carry their true poses as ``initial_pose`` (how long a right start stays right);
 * ``track 1 it, smoothing A``: the same with one step, on a second server started with
   ``--track-smoothing A`` (``--smoothing A ...``).
 
@@ -158,16 +160,18 @@ def stop_server(proc: subprocess.Popen) -> None:
 
 # ------------------------------------------------------------------------------------------- runs
 def stream_run(target: str, name: str, frames: list[SeqFrame], track: bool, box_every: int | None,
-               iterations: int | None, min_confidence: float | None = None) -> Run:
-    """One stream over ``frames``: boxes on every frame (``box_every`` None) or every ``box_every``-th."""
-    from crt6d.client import Camera, Detection, EstimateRequest, GrpcClient, Options
+               iterations: int | None, min_confidence: float | None = None, from_truth: bool = False) -> Run:
+    """One stream over ``frames``: boxes on every frame (``box_every`` None) or every ``box_every``-th;
+    ``from_truth``: the first frame's detections carry their true pose as ``initial_pose``."""
+    from crt6d.client import Camera, Detection, EstimateRequest, GrpcClient, Options, RigidPose
 
     opts = Options(iterations=iterations if track else None, track=track, track_min_confidence=min_confidence)
 
     def requests():
         for i, f in enumerate(frames):
             boxes = box_every is None or i % box_every == 0
-            dets = tuple(Detection(t.obj_id, t.bbox) for t in f.targets) if boxes else ()
+            dets = tuple(Detection(t.obj_id, t.bbox, initial_pose=RigidPose(t.R, t.t) if from_truth and i == 0
+                                   else None) for t in f.targets) if boxes else ()
             yield EstimateRequest(image=f.image, camera=Camera(f.K), detections=dets, options=opts,
                                   request_id=f.key, frame_id=i + 1)
 
@@ -291,6 +295,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="also track (1 step) with options.track_min_confidence C, for each C given")
     p.add_argument("--smoothing", type=float, nargs="*", default=[],
                    help="also track (1 step) on a server started with --track-smoothing A, for each A given")
+    p.add_argument("--from-truth", action="store_true",
+                   help="also track (1 step, boxes on the first frame) from the true poses of the first frame "
+                        "(its detections' initial_pose): how long a right start stays right")
     p.add_argument("--checkpoint", help="checkpoint to serve (default: the bundled model)")
     p.add_argument("--server", help="use this running gRPC server (host:port) instead of starting one")
     p.add_argument("--nice", type=int, default=10, help="niceness of the started server (default 10)")
@@ -339,9 +346,12 @@ def main(argv: list[str] | None = None) -> int:
                              for c in args.min_confidence]
                 else:
                     plan = [(f"track 1 it, smoothing {smoothing:g}, boxes {box_note}", True, every, 1, None)]
-                for name, track, box_every, it, min_conf in plan:
+                plan = [(*x, False) for x in plan]
+                if args.from_truth and smoothing is None:
+                    plan.append((f"track 1 it from the true first poses, boxes {box_note}", True, every, 1, None, True))
+                for name, track, box_every, it, min_conf, from_truth in plan:
                     t0 = time.perf_counter()
-                    run = stream_run(target, name, frames, track, box_every, it, min_conf)
+                    run = stream_run(target, name, frames, track, box_every, it, min_conf, from_truth)
                     s = score(run, frames, objs, track)
                     s["sequence"] = seq_name
                     rows.append(s)
