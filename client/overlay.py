@@ -112,7 +112,8 @@ def draw_pose(
         cv2.rectangle(img, _pt((x, y)), _pt((x + w, y + h)), color, 1, cv2.LINE_AA, _SHIFT)
     if label:
         name = obj.name if obj is not None and obj.name else "obj"
-        text = f"{name} #{pose.obj_id} {pose.score:.2f}"
+        conf = getattr(pose, "confidence", None)  # the pose's own confidence, else the detector's score
+        text = f"{name} #{pose.obj_id} " + (f"p={conf:.2f}" if conf is not None else f"{pose.score:.2f}")
         if getattr(pose, "track_id", 0):
             text += f" T{pose.track_id}"
         org = (int(round(x)), max(12, int(round(y)) - 4))

@@ -85,15 +85,20 @@ def _axis_angle_deg(R: np.ndarray) -> tuple[np.ndarray, float]:
     return axis, float(np.degrees(angle))
 
 
+def _conf(p) -> str:
+    c = getattr(p, "confidence", None)
+    return "-" if c is None else f"{c:.2f}"
+
+
 def format_table(resp: EstimateResponse, objects: dict[int, ObjectInfo] | None = None) -> str:
     objects = objects or {}
-    header = f"{'#':>2}  {'obj':>4}  {'name':<12} {'score':>5} {'it':>2}  {'tx':>8} {'ty':>8} {'tz':>8}  {'angle':>6}  axis"
+    header = f"{'#':>2}  {'obj':>4}  {'name':<12} {'score':>5} {'conf':>5} {'it':>2}  {'tx':>8} {'ty':>8} {'tz':>8}  {'angle':>6}  axis"
     lines = [header, "-" * len(header)]
     for i, p in enumerate(resp.poses):
         axis, angle = _axis_angle_deg(p.R)
         name = objects[p.obj_id].name if p.obj_id in objects else ""
         lines.append(
-            f"{i:>2}  {p.obj_id:>4}  {name[:12]:<12} {p.score:>5.2f} {p.iterations_run:>2}  "
+            f"{i:>2}  {p.obj_id:>4}  {name[:12]:<12} {p.score:>5.2f} {_conf(p):>5} {p.iterations_run:>2}  "
             f"{p.t[0]:>8.1f} {p.t[1]:>8.1f} {p.t[2]:>8.1f}  {angle:>6.1f}  "
             f"[{axis[0]:+.2f} {axis[1]:+.2f} {axis[2]:+.2f}]"
         )

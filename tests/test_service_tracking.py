@@ -599,3 +599,14 @@ def test_refresh_needs_a_confidence(engine):
 
     serve(eng, _config(track_refresh=1), body)
     assert eng.runs == {"detected": 1, "tracked": 3}  # no head: nothing to choose by, no fresh estimates
+
+
+def test_overlay_label_shows_the_confidence():
+    from crt6d.client.overlay import draw_pose
+    from crt6d.client.types import PoseResult
+
+    img = np.zeros((H, W, 3), np.uint8)
+    kw = dict(obj_id=1, bbox=(100, 100, 50, 50), R=np.eye(3), t=np.array([0.0, 0, 600]), score=1.0, iterations_run=1)
+    plain = draw_pose(img.copy(), PoseResult(**kw), K, axes=False)
+    conf = draw_pose(img.copy(), PoseResult(**kw, confidence=0.12), K, axes=False)
+    assert (conf[:100] != plain[:100]).any()  # "p=0.12" in place of the score "1.00"
