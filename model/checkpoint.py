@@ -16,6 +16,7 @@ touching any other tensor (the poses it serves stay bit-identical).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import re
@@ -33,6 +34,15 @@ from crt6d.model.verifier import VerifierHead
 
 FORMAT_VERSION = "1"
 _ASSETS = Path(__file__).resolve().parent / "assets"
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """The SHA-256 of a file's bytes (hex), read in 1 MiB chunks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def default_checkpoint_path() -> Path:

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from crt6d.model.checkpoint import file_sha256
 from crt6d.model.verifier import DEFAULT_GROUPS, FEATURE_GROUPS, HIT_FACTOR, VerifierConfig, VerifierHead, features
 
 
@@ -105,14 +106,6 @@ def cached_extract(core, checkpoint_sha: str, data: Path, cache: Path | None, **
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(path, **res, tag=np.array(tag))
     return {k: v for k, v in res.items()}
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def merge(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:

@@ -9,7 +9,6 @@ the warm-up inputs are the inference core's, the same code ``crt6d eval`` runs.
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import tempfile
 import time
@@ -18,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from crt6d.model.checkpoint import file_sha256
 from crt6d.model.inference import (  # noqa: F401  (resolve_* re-exported for callers of the engine)
     BatchTiming,
     CropInput,
@@ -30,14 +30,6 @@ from crt6d.service.images import decode_image  # noqa: F401  (re-export)
 from crt6d.service.schemas import CropJob, CropResult, ModelInfo, ObjectInfo
 
 log = logging.getLogger(__name__)
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 class Engine:
