@@ -465,7 +465,7 @@ async def _run_group(service, request, parsed, crops: list[PlannedCrop], n_iter:
         reservation.release()
 
 
-def choose(det_poses: list[PoseResult | None], alternates: list[PlannedCrop],
+def choose_on_detection(det_poses: list[PoseResult | None], alternates: list[PlannedCrop],
            alt_poses: list[PoseResult | None]) -> set[int]:
     """``best``: per matched detection, keep the more confident of its fresh estimate and its track's
     continuation (in place in ``det_poses``; a tie keeps the fresh one). -> detections whose pose is the
@@ -550,7 +550,7 @@ async def run_tracked(service, request, parsed, turn: FrameTurn, tracks: TrackSe
             raise res
     det_res, track_res, alt_res, fresh_res = groups
     det_poses = _by_detection(det_res, len(plan.detections))
-    continued = choose(det_poses, plan.alternates, _by_detection(alt_res, len(plan.alternates)))
+    continued = choose_on_detection(det_poses, plan.alternates, _by_detection(alt_res, len(plan.alternates)))
     track_poses = _by_detection(track_res, len(plan.tracked))
     fresh = choose_refresh(track_poses, plan.refresh, _by_detection(fresh_res, len(plan.refresh)))
     poses, lost = tracks.commit(plan, det_poses, track_poses, parsed.K, w, h, min_conf, fresh)
