@@ -158,8 +158,9 @@ class Plan:
     tracked: list[PlannedCrop]  # live tracks without a detection, by track id
     left: list[Track]  # tracks whose projected box left the image before the frame ran
     superseded: list[Track] = dataclasses.field(default_factory=list)  # unmatched, their object re-detected
-    #: ``best``: a matched detection's second hypothesis, its track's last pose in the detection's box
-    alternates: list[PlannedCrop] = dataclasses.field(default_factory=list)
+    #: ``best``: a matched detection's second hypothesis, (its index in ``detections``, the crop: its
+    #: track's last pose in the detection's box)
+    alternates: list[tuple[int, PlannedCrop]] = dataclasses.field(default_factory=list)
     #: ``track_refresh``: a fresh estimate beside a tracked pose, (its index in ``tracked``, the crop)
     refresh: list[tuple[int, PlannedCrop]] = dataclasses.field(default_factory=list)
 
@@ -269,7 +270,7 @@ class TrackSet:
                 if self.on_detection == "continue":
                     crop.init = last
                 else:  # best: the coarse estimate here, the continuation beside it
-                    alternates.append(dataclasses.replace(crop, init=last))
+                    alternates.append((i, dataclasses.replace(crop, init=last)))
             dets.append(crop)
         tracked, left, superseded, refresh = [], [], [], []
         detected_objects = set(parsed.obj_idx)
@@ -375,6 +376,7 @@ class TrackSet:
                 out.append(pose)
             if reason is not None:
                 end(tr, reason)
+        refreshed = {k for k, _ in plan.refresh}
         for k, (crop, pose) in enumerate(zip(plan.tracked, track_poses)):
             tr = crop.track
             if pose is not None and k not in fresh:
@@ -388,7 +390,7 @@ class TrackSet:
             if tr.track_id not in self.tracks:  # evicted for a new detection of this frame
                 continue
             self._apply(tr, pose, box, tr.score, detection=False)
-            if k in fresh or any(j == k for j, _ in plan.refresh):
+            if k in refreshed:
                 tr.since_fresh = 0  # a refresh ran (whichever pose stayed)
             if reason is not None:
                 end(tr, reason)
@@ -465,35 +467,19 @@ async def _run_group(service, request, parsed, crops: list[PlannedCrop], n_iter:
         reservation.release()
 
 
-def choose_on_detection(det_poses: list[PoseResult | None], alternates: list[PlannedCrop],
-           alt_poses: list[PoseResult | None]) -> set[int]:
-    """``best``: per matched detection, keep the more confident of its fresh estimate and its track's
-    continuation (in place in ``det_poses``; a tie keeps the fresh one). -> detections whose pose is the
-    continuation."""
+def keep_more_confident(poses: list[PoseResult | None], seconds: list[tuple[int, PlannedCrop]],
+                        second_poses: list[PoseResult | None]) -> set[int]:
+    """Two hypotheses of one crop (``best``: a detection's fresh estimate and its track's continuation;
+    ``track_refresh``: a tracked pose's continuation and a fresh estimate): where the second's confidence
+    is higher, it replaces ``poses[k]`` in place (a tie keeps the first). -> the indices replaced."""
     taken = set()
-    for crop, alt in zip(alternates, alt_poses):
-        i = crop.det_index
-        fresh = det_poses[i]
-        if alt is None or alt.confidence is None:
-            continue
-        if fresh is None or fresh.confidence is None or alt.confidence > fresh.confidence:
-            alt.detection = fresh.detection if fresh is not None else i
-            det_poses[i] = alt
-            taken.add(i)
-    return taken
-
-
-def choose_refresh(track_poses: list[PoseResult | None], refresh: list[tuple[int, PlannedCrop]],
-                   fresh_poses: list[PoseResult | None]) -> set[int]:
-    """``track_refresh``: per refreshed track, keep the more confident of its continuation and the fresh
-    estimate (in place in ``track_poses``; a tie keeps the continuation). -> indices now fresh."""
-    taken = set()
-    for (k, _), new in zip(refresh, fresh_poses):
-        cont = track_poses[k]
+    for (k, _), new in zip(seconds, second_poses):
+        first = poses[k]
         if new is None or new.confidence is None:
             continue
-        if cont is None or cont.confidence is None or new.confidence > cont.confidence:
-            track_poses[k] = new
+        if first is None or first.confidence is None or new.confidence > first.confidence:
+            new.detection = first.detection if first is not None else k
+            poses[k] = new
             taken.add(k)
     return taken
 
@@ -529,7 +515,8 @@ async def run_tracked(service, request, parsed, turn: FrameTurn, tracks: TrackSe
     raw = ImageInput(raw_rgb=np.ascontiguousarray(image).reshape(-1), raw_width=w, raw_height=h)
     tasks = [asyncio.ensure_future(_run_group(service, request, parsed, plan.detections, n_det, raw)),
              asyncio.ensure_future(_run_group(service, request, parsed, plan.tracked, n_track, raw)),
-             asyncio.ensure_future(_run_group(service, request, parsed, plan.alternates, n_det, raw)),
+             asyncio.ensure_future(_run_group(service, request, parsed, [c for _, c in plan.alternates], n_det,
+                                              raw)),
              asyncio.ensure_future(_run_group(service, request, parsed, [c for _, c in plan.refresh], n_det, raw))]
     try:
         await asyncio.wait(tasks)
@@ -550,9 +537,9 @@ async def run_tracked(service, request, parsed, turn: FrameTurn, tracks: TrackSe
             raise res
     det_res, track_res, alt_res, fresh_res = groups
     det_poses = _by_detection(det_res, len(plan.detections))
-    continued = choose_on_detection(det_poses, plan.alternates, _by_detection(alt_res, len(plan.alternates)))
+    continued = keep_more_confident(det_poses, plan.alternates, _by_detection(alt_res, len(plan.alternates)))
     track_poses = _by_detection(track_res, len(plan.tracked))
-    fresh = choose_refresh(track_poses, plan.refresh, _by_detection(fresh_res, len(plan.refresh)))
+    fresh = keep_more_confident(track_poses, plan.refresh, _by_detection(fresh_res, len(plan.refresh)))
     poses, lost = tracks.commit(plan, det_poses, track_poses, parsed.K, w, h, min_conf, fresh)
     done = [r for r in groups if r is not None]
     rejected = list(getattr(det_res, "rejected", None) or []) if det_res is not None else []
