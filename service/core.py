@@ -239,6 +239,13 @@ class Anytime(NamedTuple):
     min_confidence: float | None
 
 
+def validate_probability(v, field: str) -> float:
+    """A confidence threshold: a number in [0, 1] (not a bool), else InvalidOption naming ``field``."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not 0 <= v <= 1:
+        raise InvalidOption(f"must be a number in [0, 1], got {v!r}", field=field)
+    return float(v)
+
+
 def validate_anytime(options: EstimateOptions, has_confidence: bool) -> Anytime:
     """``options.until``, ``min_update_deg``, ``min_update_mm`` and ``min_confidence``, checked."""
     until = options.until or "all"
@@ -255,12 +262,10 @@ def validate_anytime(options: EstimateOptions, has_confidence: bool) -> Anytime:
         values[name] = float(v)
     mc = options.min_confidence
     if mc is not None:
-        if isinstance(mc, bool) or not isinstance(mc, (int, float)) or not math.isfinite(mc) or not 0 <= mc <= 1:
-            raise InvalidOption(f"must be a number in [0, 1], got {mc!r}", field="options.min_confidence")
+        mc = validate_probability(mc, "options.min_confidence")
         if not has_confidence:
             raise InvalidOption("this model has no verification head, so its poses have no confidence "
                                 "(model.confidence is false)", field="options.min_confidence")
-        mc = float(mc)
     return Anytime(until, values["min_update_deg"], values["min_update_mm"], mc)
 
 

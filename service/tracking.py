@@ -60,13 +60,12 @@ from __future__ import annotations
 import asyncio
 import copy
 import dataclasses
-import math
 import time
 
 import cv2
 import numpy as np
 
-from crt6d.service.errors import DeadlineExceeded, InvalidOption, NonFinitePose
+from crt6d.service.errors import DeadlineExceeded, NonFinitePose
 from crt6d.service.images import decode_image
 from crt6d.service.schemas import DetectionInput, EstimateResult, ImageInput, LostTrack, PoseResult, Timing
 
@@ -424,12 +423,10 @@ class TrackSet:
 
 # ------------------------------------------------------------------------------------- the frame path
 def track_min_confidence(options, default: float) -> float:
+    from crt6d.service.core import validate_probability  # noqa: PLC0415 - core imports this module
+
     v = options.track_min_confidence
-    if v is None:
-        return float(default)
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not 0 <= v <= 1:
-        raise InvalidOption(f"must be a number in [0, 1], got {v!r}", field="options.track_min_confidence")
-    return float(v)
+    return float(default) if v is None else validate_probability(v, "options.track_min_confidence")
 
 
 def _decode_checked(service, request, parsed) -> np.ndarray:
