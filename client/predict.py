@@ -122,12 +122,15 @@ def response_to_json(resp: EstimateResponse) -> dict:
         "poses": [
             {
                 "obj_id": p.obj_id, "bbox": list(p.bbox), "R": p.R.ravel().tolist(), "t": p.t.tolist(),
-                "score": p.score, "iterations_run": p.iterations_run,
-                "trace": [{"iteration": s.iteration, "R": s.R.ravel().tolist(), "t": s.t.tolist()} for s in p.trace],
+                "score": p.score, "confidence": p.confidence, "iterations_run": p.iterations_run,
+                "stop_reason": p.stop_reason, "detection": p.detection,
+                "trace": [{"iteration": s.iteration, "R": s.R.ravel().tolist(), "t": s.t.tolist(),
+                           "confidence": s.confidence} for s in p.trace],
                 **({"warnings": list(p.warnings)} if p.warnings else {}),
             }  # fmt: skip
             for p in resp.poses
         ],
+        "rejected": [dataclasses.asdict(r) for r in resp.rejected],
         "timing": dataclasses.asdict(resp.timing),
         "latency_ms": resp.latency_ms,
     }

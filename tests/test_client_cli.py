@@ -135,3 +135,23 @@ def test_predict_server_defaults_to_local_serve(monkeypatch):
     monkeypatch.setenv("CRT6D_SERVER", "grpc://pose-host:50051")
     assert predict.build_parser().parse_args(["--sample"]).server == "grpc://pose-host:50051"
     assert predict.build_parser().parse_args(["--sample", "--server", "http://x:1"]).server == "http://x:1"
+
+
+def test_predict_json_carries_confidence_stop_reason_and_rejected():
+    import json
+
+    import numpy as np
+
+    from crt6d.client.predict import response_to_json
+    from crt6d.client.types import EstimateResponse, PoseResult, RejectedPose, TraceStep
+
+    pose = PoseResult(obj_id=1, bbox=(1, 2, 3, 4), R=np.eye(3), t=np.array([0.0, 0, 500]), score=0.9, iterations_run=1,
+                      trace=(TraceStep(0, np.eye(3), np.zeros(3), confidence=0.2),
+                             TraceStep(1, np.eye(3), np.zeros(3), confidence=0.7)),
+                      confidence=0.7, stop_reason="converged", detection=1)
+    resp = EstimateResponse(poses=(pose,), rejected=(RejectedPose(0, 5, (0, 0, 9, 9), 0.05, "below"),))
+    out = json.loads(json.dumps(response_to_json(resp)))
+    p = out["poses"][0]
+    assert (p["confidence"], p["stop_reason"], p["detection"], p["score"]) == (0.7, "converged", 1, 0.9)
+    assert [s["confidence"] for s in p["trace"]] == [0.2, 0.7]
+    assert out["rejected"] == [{"detection": 0, "obj_id": 5, "bbox": [0, 0, 9, 9], "confidence": 0.05, "reason": "below"}]
