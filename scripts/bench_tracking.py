@@ -14,8 +14,8 @@ real sequence; skipped when absent). Runs, each one gRPC stream over the sequenc
   ``--real-box-every``-th frame (real), ``options.iterations`` N for the tracked poses (``--iterations``);
 * ``track 1 it, min conf C``: one step, ``options.track_min_confidence`` C (``--min-confidence C ...``;
   with a checkpoint that has a verification head);
-* ``track 1 it from the true first poses`` (``--from-truth``): one step, the first frame's detections
-  carry their true poses as ``initial_pose`` (how long a right start stays right);
+* ``track N it from the true first poses`` (``--from-truth``): as ``track, N it``, but the first frame's
+  detections carry their true poses as ``initial_pose`` (how long a right start stays right);
 * ``track 1 it, smoothing A``: the same with one step, on a second server started with
   ``--track-smoothing A`` (``--smoothing A ...``).
 
@@ -296,13 +296,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--smoothing", type=float, nargs="*", default=[],
                    help="also track (1 step) on a server started with --track-smoothing A, for each A given")
     p.add_argument("--from-truth", action="store_true",
-                   help="also track (1 step, boxes on the first frame) from the true poses of the first frame "
-                        "(its detections' initial_pose): how long a right start stays right")
+                   help="also track (each --iterations value, boxes on the first frame) from the true poses of the "
+                        "first frame (its detections' initial_pose): how long a right start stays right")
     p.add_argument("--checkpoint", help="checkpoint to serve (default: the bundled model)")
     p.add_argument("--server", help="use this running gRPC server (host:port) instead of starting one")
     p.add_argument("--nice", type=int, default=10, help="niceness of the started server (default 10)")
     p.add_argument("--speed-repeat", type=int, default=3,
                    help="then alternate per-frame and 1-step tracking this many times for frames/s (0 = skip)")
+    p.add_argument("--server-flags", default="",
+                   help="more flags for every started server, one string (e.g. \"--track-motion none\")")
     p.add_argument("--json", type=Path, help="write the rows here")
     args = p.parse_args(argv)
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # a started server is stopped on the way out
@@ -327,12 +329,13 @@ def main(argv: list[str] | None = None) -> int:
 
     # the default server, then one per --smoothing value (its tracked runs only)
     servers = [(None, [])] + [(a, ["--track-smoothing", str(a)]) for a in args.smoothing]
+    extra = args.server_flags.split()
     rows = []
     for smoothing, flags in servers:
         proc = None
         target = args.server
         if target is None or smoothing is not None:
-            proc, target = start_server(args.checkpoint, args.nice, flags)
+            proc, target = start_server(args.checkpoint, args.nice, [*extra, *flags])
         try:
             for seq_name, frames, real_every in seqs:
                 n_obj = max(len(f.targets) for f in frames)
@@ -348,7 +351,8 @@ def main(argv: list[str] | None = None) -> int:
                     plan = [(f"track 1 it, smoothing {smoothing:g}, boxes {box_note}", True, every, 1, None)]
                 plan = [(*x, False) for x in plan]
                 if args.from_truth and smoothing is None:
-                    plan.append((f"track 1 it from the true first poses, boxes {box_note}", True, every, 1, None, True))
+                    plan += [(f"track {n} it from the true first poses, boxes {box_note}", True, every, n, None, True)
+                             for n in args.iterations]
                 for name, track, box_every, it, min_conf, from_truth in plan:
                     t0 = time.perf_counter()
                     run = stream_run(target, name, frames, track, box_every, it, min_conf, from_truth)
@@ -363,7 +367,7 @@ def main(argv: list[str] | None = None) -> int:
     speed: dict[str, list[float]] = {}
     if args.speed_repeat > 0 and seqs[0][2] is None:  # the rendered sequence
         _, frames, _ = seqs[0]
-        proc, target = (None, args.server) if args.server else start_server(args.checkpoint, args.nice)
+        proc, target = (None, args.server) if args.server else start_server(args.checkpoint, args.nice, extra)
         try:
             for _ in range(args.speed_repeat):
                 for name, track in (("per-frame, boxes every frame", False), ("track 1 it, boxes first frame", True)):

@@ -94,6 +94,11 @@ class ServiceConfig(BaseSettings):
         "estimate in its projected box (coarse head, all iterations) and the more confident of the two stays "
         "(0 = never; needs a verification head)",
     )
+    track_motion: Literal["none", "flow"] = Field(
+        "none", description="tracking: before a tracked pose is refined, start it from its last pose as it was (none), "
+        "or carry it from the stream's previous tracking frame into this one by image flow and PnP (flow; "
+        "docs/tracking.md#a-motion-model-image-flow)",
+    )
     grpc_max_concurrent_rpcs: int = Field(
         64, ge=1, description="gRPC calls (streams included) served at once; more get RESOURCE_EXHAUSTED"
     )

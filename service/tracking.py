@@ -67,6 +67,7 @@ import numpy as np
 
 from crt6d.service.errors import DeadlineExceeded, NonFinitePose
 from crt6d.service.images import decode_image
+from crt6d.service.motion import FlowPoints, FlowSettings, Motion, occluder_masks, propagate_pose, to_gray
 from crt6d.service.schemas import DetectionInput, EstimateResult, ImageInput, LostTrack, PoseResult, Timing
 
 #: a detection continues a track of its object when their boxes overlap by at least this IoU
@@ -139,6 +140,7 @@ class Track:
     frames: int = 1  # frames it has a pose in
     since_detection: int = 0  # frames since a detection last confirmed it
     since_fresh: int = 0  # frames since its pose last came from a fresh estimate (a detection or a refresh)
+    flow_points: FlowPoints | None = None  # the motion model's followed points (None: seed them from the pose)
 
 
 @dataclasses.dataclass
@@ -149,6 +151,7 @@ class PlannedCrop:
     det_index: int | None  # index of the frame's detection; None: a tracked pose (no detection)
     track: Track | None  # the track it continues (matched or tracked); None: a new detection
     init: object | None = None  # ValidPose of the start (tracked: the last pose; a detection: its initial_pose)
+    motion: Motion | None = None  # the motion model's prediction this start came from
 
 
 @dataclasses.dataclass
@@ -191,15 +194,22 @@ class TrackSet:
     ``metrics``: ServiceMetrics (tracks gauge, lost counter) or None."""
 
     def __init__(self, objects, max_tracks: int, metrics=None, smoothing: float = 1.0,
-                 on_detection: str = "continue", refresh: int = 0) -> None:
+                 on_detection: str = "continue", refresh: int = 0, motion: str = "none") -> None:
         if on_detection not in ("continue", "reanchor", "best"):
             raise ValueError(f"on_detection must be continue, reanchor or best, got {on_detection!r}")
+        if motion not in ("flow", "none"):
+            raise ValueError(f"motion must be flow or none, got {motion!r}")
         self.objects = objects
         self.max_tracks = int(max_tracks)
         self.metrics = metrics
         self.smoothing = float(smoothing)
         self.on_detection = on_detection
         self.refresh = int(refresh)
+        self.motion = motion
+        self.flow = FlowSettings()
+        #: the last committed tracking frame, grey, and its K (the motion model's previous frame)
+        self.prev_gray: np.ndarray | None = None
+        self.prev_K: np.ndarray | None = None
         self.tracks: dict[int, Track] = {}
         self.next_id = 1
         self._tail: asyncio.Future | None = None
@@ -212,7 +222,7 @@ class TrackSet:
         if not service.engine.info.confidence:  # no confidence to choose by
             mode, refresh = ("continue" if mode == "best" else mode), 0
         return cls(service.engine.objects, cfg.stream_max_tracks, service.metrics, cfg.track_smoothing, mode,
-                   refresh)
+                   refresh, cfg.track_motion)
 
     def turn(self) -> FrameTurn:
         """The next tracking frame's turn (call in frame order, before the frame starts)."""
@@ -227,6 +237,7 @@ class TrackSet:
             self.metrics.tracks.dec(len(self.tracks))
         self.tracks.clear()
         self._tail = None
+        self.prev_gray = self.prev_K = None
 
     def points(self, obj_idx: int) -> np.ndarray:
         if obj_idx not in self._points:
@@ -238,13 +249,43 @@ class TrackSet:
     def box_of(self, obj_idx: int, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray | None:
         return projected_box(self.points(obj_idx), R, t, K)
 
+    # ----------------------------------------------------------------------------------------- motion
+    def predict(self, gray: np.ndarray, K: np.ndarray) -> dict[int, Motion]:
+        """The live tracks' poses carried from the previous tracking frame into this one (``gray`` [H,W]
+        uint8, ``K`` its intrinsics) by :func:`crt6d.service.motion.propagate_pose`, each track's model
+        masked where another track lies in front of it, following the points the track kept. -> {track id:
+        Motion} for the tracks whose motion was found (changes nothing; empty with ``motion`` none or
+        without a previous frame)."""
+        if self.motion != "flow" or self.prev_gray is None or not self.tracks:
+            return {}
+        if self.prev_gray.shape != gray.shape:
+            return {}
+        h, w = gray.shape
+        live = list(self.tracks.values())
+        pts = [np.asarray(self.objects.model_points[tr.obj_idx], np.float64) for tr in live]
+        occ = occluder_masks(pts, [(tr.R, tr.t) for tr in live], self.prev_K, w, h)
+        out = {}
+        for tr, p, o in zip(live, pts, occ):
+            m = propagate_pose(self.prev_gray, gray, self.prev_K, K, p, tr.R, tr.t,
+                               float(self.objects.diameters[tr.obj_idx]), self.flow, occluders=o,
+                               followed=tr.flow_points)
+            if m is not None:
+                out[tr.track_id] = m
+        return out
+
     # ------------------------------------------------------------------------------------------- plan
-    def plan(self, parsed, K: np.ndarray, width: int, height: int) -> Plan:
-        """Match the frame's detections to the tracks and list the crops to run (changes nothing)."""
+    def plan(self, parsed, K: np.ndarray, width: int, height: int,
+             predicted: dict[int, Motion] | None = None) -> Plan:
+        """Match the frame's detections to the tracks and list the crops to run (changes nothing).
+        ``predicted``: poses carried into this frame by the motion model (:meth:`predict`); a track
+        without one starts from its last pose."""
         from crt6d.service.core import ValidPose  # noqa: PLC0415 - core imports this module
 
+        predicted = predicted or {}
+        start = {tid: (predicted[tid].R, predicted[tid].t) if tid in predicted else (tr.R, tr.t)
+                 for tid, tr in self.tracks.items()}
         boxes_now: dict[int, np.ndarray | None] = {
-            tid: self.box_of(tr.obj_idx, tr.R, tr.t, K) for tid, tr in self.tracks.items()
+            tid: self.box_of(tr.obj_idx, *start[tid], K) for tid, tr in self.tracks.items()
         }
         pairs = []
         for i, (oi, b) in enumerate(zip(parsed.obj_idx, parsed.bboxes)):
@@ -265,7 +306,7 @@ class TrackSet:
             crop = PlannedCrop(obj_idx=parsed.obj_idx[i], bbox=np.asarray(parsed.bboxes[i], np.float64),
                                score=parsed.scores[i], det_index=i, track=tr, init=parsed.init[i])
             if tr is not None and crop.init is None and self.on_detection != "reanchor":
-                last = ValidPose(tr.R, tr.t, None)
+                last = ValidPose(*start[tr.track_id], None)
                 if self.on_detection == "continue":
                     crop.init = last
                 else:  # best: the coarse estimate here, the continuation beside it
@@ -284,7 +325,7 @@ class TrackSet:
                 left.append(tr)
                 continue
             crop = PlannedCrop(obj_idx=tr.obj_idx, bbox=box, score=tr.score, det_index=None, track=tr,
-                               init=ValidPose(tr.R, tr.t, None))
+                               init=ValidPose(*start[tid], None), motion=predicted.get(tid))
             if self.refresh > 0 and tr.since_fresh + 1 >= self.refresh:
                 refresh.append((len(tracked), dataclasses.replace(crop, init=None)))
             tracked.append(crop)
@@ -309,22 +350,25 @@ class TrackSet:
             return "implausible", box
         if crop.det_index is None and crop.track is not None:
             diameter = float(self.objects.diameters[crop.obj_idx])
-            if np.linalg.norm(t - crop.track.t) > MAX_JUMP_DIAMETERS * diameter:
+            ref = crop.track.t if crop.init is None else np.asarray(crop.init.t, np.float64)
+            if np.linalg.norm(t - ref) > MAX_JUMP_DIAMETERS * diameter:
                 return "implausible", box
         if inside_fraction(box, width, height) < MIN_INSIDE:
             return "left_image", box
         return None, box
 
-    def smooth(self, tr: Track, pose: PoseResult) -> None:
-        """A tracked pose in place: ``smoothing`` of the way from the track's last pose to the refined one
-        (rotation along the geodesic), which damps the refiner's frame-to-frame noise and lags the motion."""
+    def smooth(self, crop: PlannedCrop, pose: PoseResult) -> None:
+        """A tracked pose in place: ``smoothing`` of the way from the crop's start (the track's last pose,
+        or the motion model's prediction of it) to the refined one (rotation along the geodesic), which
+        damps the refiner's frame-to-frame noise."""
         a = self.smoothing
+        start_R, start_t = np.asarray(crop.init.R, np.float64), np.asarray(crop.init.t, np.float64)
         R = np.asarray(pose.R, np.float64).reshape(3, 3)
         t = np.asarray(pose.t, np.float64)
         if a >= 1.0 or not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
             return  # (the sanity rule ends a non-finite one)
-        pose.R = interpolate_rotation(tr.R, R, a).reshape(9).tolist()
-        pose.t = ((1.0 - a) * tr.t + a * t).tolist()
+        pose.R = interpolate_rotation(start_R, R, a).reshape(9).tolist()
+        pose.t = ((1.0 - a) * start_t + a * t).tolist()
 
     def commit(self, plan: Plan, det_poses: list[PoseResult | None], track_poses: list[PoseResult | None],
                K: np.ndarray, width: int, height: int,
@@ -379,7 +423,7 @@ class TrackSet:
         for k, (crop, pose) in enumerate(zip(plan.tracked, track_poses)):
             tr = crop.track
             if pose is not None and k not in fresh:
-                self.smooth(tr, pose)
+                self.smooth(crop, pose)
             reason, box = self._check(crop, pose, K, width, height, min_confidence)
             if pose is not None:
                 pose.track_id = tr.track_id
@@ -391,6 +435,7 @@ class TrackSet:
             self._apply(tr, pose, box, tr.score, detection=False)
             if k in refreshed:
                 tr.since_fresh = 0  # a refresh ran (whichever pose stayed)
+            tr.flow_points = self._kept_points(crop, pose, k in fresh)
             if reason is not None:
                 end(tr, reason)
         # one instance, two tracks: the one a detection confirmed more recently stays
@@ -408,6 +453,21 @@ class TrackSet:
         return out, lost
 
     @staticmethod
+    def _kept_points(crop: PlannedCrop, pose: PoseResult | None, fresh: bool) -> FlowPoints | None:
+        """The motion model's points follow on only while the track's pose is the one they gave (a
+        refinement step, smoothing or a fresh estimate that moved it by more than 0.1 mm or 0.01 degree
+        makes them seed anew from the new pose)."""
+        m = crop.motion
+        if m is None or m.points is None or pose is None or fresh:
+            return None
+        R = np.asarray(pose.R, np.float64).reshape(3, 3)
+        t = np.asarray(pose.t, np.float64)
+        cos = np.clip((np.trace(m.R.T @ R) - 1.0) / 2.0, -1.0, 1.0)
+        if np.linalg.norm(t - m.t) > 0.1 or np.degrees(np.arccos(cos)) > 0.01:
+            return None
+        return m.points
+
+    @staticmethod
     def _apply(tr: Track, pose: PoseResult | None, box: np.ndarray | None, score: float, detection: bool) -> None:
         if pose is not None:
             tr.R = np.asarray(pose.R, np.float64).reshape(3, 3)
@@ -419,6 +479,8 @@ class TrackSet:
         tr.frames += 1
         tr.since_detection = 0 if detection else tr.since_detection + 1
         tr.since_fresh = 0 if detection else tr.since_fresh + 1
+        if detection:
+            tr.flow_points = None
 
 
 # ------------------------------------------------------------------------------------- the frame path
@@ -508,7 +570,11 @@ async def run_tracked(service, request, parsed, turn: FrameTurn, tracks: TrackSe
     if parsed.deadline is not None and time.monotonic() >= parsed.deadline:
         raise DeadlineExceeded("deadline expired while the stream's previous tracking frame ran")
     h, w = image.shape[:2]
-    plan = tracks.plan(parsed, parsed.K, w, h)
+    gray = predicted = None
+    if tracks.motion == "flow":
+        gray = await service.offload(to_gray, image)
+        predicted = await service.offload(tracks.predict, gray, parsed.K)
+    plan = tracks.plan(parsed, parsed.K, w, h, predicted)
     raw = ImageInput(raw_rgb=np.ascontiguousarray(image).reshape(-1), raw_width=w, raw_height=h)
     tasks = [asyncio.ensure_future(_run_group(service, request, parsed, plan.detections, n_det, raw)),
              asyncio.ensure_future(_run_group(service, request, parsed, plan.tracked, n_track, raw)),
@@ -538,6 +604,8 @@ async def run_tracked(service, request, parsed, turn: FrameTurn, tracks: TrackSe
     track_poses = _by_detection(track_res, len(plan.tracked))
     fresh = keep_more_confident(track_poses, plan.refresh, _by_detection(fresh_res, len(plan.refresh)))
     poses, lost = tracks.commit(plan, det_poses, track_poses, parsed.K, w, h, min_conf, fresh)
+    if gray is not None:  # the motion model's previous frame: the last one that changed the tracks
+        tracks.prev_gray, tracks.prev_K = gray, np.asarray(parsed.K, np.float64)
     done = [r for r in groups if r is not None]
     rejected = list(getattr(det_res, "rejected", None) or []) if det_res is not None else []
     rejected = [r for r in rejected if getattr(r, "detection", -1) not in continued]

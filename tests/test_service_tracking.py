@@ -167,10 +167,13 @@ def test_smooth_goes_part_of_the_way_along_the_geodesic():
     import types
 
     from crt6d.service.schemas import PoseResult
-    from crt6d.service.tracking import Track, TrackSet, interpolate_rotation
+    from crt6d.service.core import ValidPose
+    from crt6d.service.tracking import PlannedCrop, Track, TrackSet, interpolate_rotation
 
     np.testing.assert_allclose(interpolate_rotation(np.eye(3), _rz(40), 0.25), _rz(10), atol=1e-9)
-    tr = Track(1, 0, 1, _rz(10), np.array([0.0, 0, 500]), np.zeros(4), 1.0, None)
+    track = Track(1, 0, 1, _rz(0), np.array([0.0, 0, 400]), np.zeros(4), 1.0, None)
+    # the crop's start (the motion model's prediction of the track's pose) is where smoothing starts from
+    tr = PlannedCrop(0, np.zeros(4), 1.0, None, track, init=ValidPose(_rz(10), np.array([0.0, 0, 500]), None))
     p = PoseResult(obj_id=1, bbox=[0, 0, 1, 1], R=_rz(30).reshape(9).tolist(), t=[10.0, 0, 520], score=1.0,
                    iterations_run=1)
     TrackSet(types.SimpleNamespace(), 4, smoothing=0.5).smooth(tr, p)
