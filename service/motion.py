@@ -96,13 +96,19 @@ class FlowPoints:
     uv: np.ndarray
 
 
+def structure_map(gray: np.ndarray) -> np.ndarray:
+    """The least eigenvalue of the structure tensor at every pixel (5 px blocks): where flow is
+    well-posed."""
+    return cv2.cornerMinEigenVal(gray, 5)
+
+
 def seed_points(gray: np.ndarray, K: np.ndarray, points: np.ndarray, R: np.ndarray, t: np.ndarray,
                 diameter: float, settings: FlowSettings = FlowSettings(),
-                occluders: np.ndarray | None = None) -> FlowPoints | None:
+                occluders: np.ndarray | None = None, structure: np.ndarray | None = None) -> FlowPoints | None:
     """The object's trackable surface samples in ``gray`` at pose (``R``, ``t``): visible (a coarse
     z-buffer of the posed samples; not under ``occluders``), preferably away from the outline, and on
     image structure (the least eigenvalue of the structure tensor, strongest first). None when fewer
-    than ``settings.min_points``."""
+    than ``settings.min_points``. ``structure``: :func:`structure_map` of ``gray``, when the caller has it."""
     h, w = gray.shape[:2]
     R = np.asarray(R, np.float64)
     t = np.asarray(t, np.float64).reshape(3)
@@ -126,7 +132,7 @@ def seed_points(gray: np.ndarray, K: np.ndarray, points: np.ndarray, R: np.ndarr
     gy = np.clip(np.floor((uv[:, 1] + 0.5) / cell).astype(np.int64), 0, depth.shape[0] - 1)
     inside = (uv[:, 0] >= 2) & (uv[:, 0] <= w - 3) & (uv[:, 1] >= 2) & (uv[:, 1] <= h - 3)
     visible = inside & (cam_pts[:, 2] <= depth[gy, gx] + settings.visible_tol * diameter)
-    eig = cv2.cornerMinEigenVal(gray, 5)
+    eig = structure if structure is not None else structure_map(gray)
     ix = np.clip(np.round(uv[:, 0]).astype(int), 0, w - 1)
     iy = np.clip(np.round(uv[:, 1]).astype(int), 0, h - 1)
     # first the samples whose flow window lies on the object, away from its outline (the background
@@ -146,7 +152,7 @@ def seed_points(gray: np.ndarray, K: np.ndarray, points: np.ndarray, R: np.ndarr
 def propagate_pose(prev_gray: np.ndarray, gray: np.ndarray, K_prev: np.ndarray, K: np.ndarray,
                    points: np.ndarray, R: np.ndarray, t: np.ndarray, diameter: float,
                    settings: FlowSettings = FlowSettings(), occluders: np.ndarray | None = None,
-                   followed: FlowPoints | None = None) -> Motion | None:
+                   followed: FlowPoints | None = None, structure: np.ndarray | None = None) -> Motion | None:
     """The pose (``R`` [3,3], ``t`` [3] mm) of an object in ``prev_gray`` carried into ``gray`` by flow.
 
     ``points`` [M,3] mm: surface samples of the object's model; ``K_prev``/``K``: the two frames'
@@ -154,7 +160,8 @@ def propagate_pose(prev_gray: np.ndarray, gray: np.ndarray, K_prev: np.ndarray, 
     where something else lies in front of this object (no point is taken there). ``followed``: the
     points the last step kept (:attr:`Motion.points`); with fewer than :attr:`FlowSettings.reseed_below`
     of them, new ones are seeded from the pose (:func:`seed_points`). -> :class:`Motion` or None (too few
-    trackable points, no consistent rigid motion, or an implausible jump)."""
+    trackable points, no consistent rigid motion, or an implausible jump). ``structure``: the
+    previous frame's :func:`structure_map`, shared by its objects."""
     h, w = prev_gray.shape[:2]
     if gray.shape[:2] != (h, w):
         return None
@@ -162,7 +169,7 @@ def propagate_pose(prev_gray: np.ndarray, gray: np.ndarray, K_prev: np.ndarray, 
     t = np.asarray(t, np.float64).reshape(3)
     if followed is None or len(followed.uv) < settings.reseed_below:
         # top up: the points still followed keep their surface points, new ones join them
-        seeded = seed_points(prev_gray, K_prev, points, R, t, diameter, settings, occluders)
+        seeded = seed_points(prev_gray, K_prev, points, R, t, diameter, settings, occluders, structure)
         if seeded is not None and followed is not None and len(followed.uv):
             gap = np.linalg.norm(seeded.uv[:, None, :] - followed.uv[None, :, :], axis=2).min(1)
             new = gap > settings.min_gap_px

@@ -67,7 +67,7 @@ import numpy as np
 
 from crt6d.service.errors import DeadlineExceeded, NonFinitePose
 from crt6d.service.images import decode_image
-from crt6d.service.motion import FlowPoints, FlowSettings, Motion, occluder_masks, propagate_pose, to_gray
+from crt6d.service.motion import FlowPoints, FlowSettings, Motion, occluder_masks, propagate_pose, structure_map, to_gray
 from crt6d.service.schemas import DetectionInput, EstimateResult, ImageInput, LostTrack, PoseResult, Timing
 
 #: a detection continues a track of its object when their boxes overlap by at least this IoU
@@ -265,10 +265,13 @@ class TrackSet:
         pts = [np.asarray(self.objects.model_points[tr.obj_idx], np.float64) for tr in live]
         occ = occluder_masks(pts, [(tr.R, tr.t) for tr in live], self.prev_K, w, h)
         out = {}
+        eig = None
         for tr, p, o in zip(live, pts, occ):
+            if eig is None and (tr.flow_points is None or len(tr.flow_points.uv) < self.flow.reseed_below):
+                eig = structure_map(self.prev_gray)  # once per frame, for every track that seeds points
             m = propagate_pose(self.prev_gray, gray, self.prev_K, K, p, tr.R, tr.t,
                                float(self.objects.diameters[tr.obj_idx]), self.flow, occluders=o,
-                               followed=tr.flow_points)
+                               followed=tr.flow_points, structure=eig)
             if m is not None:
                 out[tr.track_id] = m
         return out
