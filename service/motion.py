@@ -56,6 +56,19 @@ def to_gray(image: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
 
 
+def projected_box(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray | None:
+    """The [x, y, w, h] box of ``points`` [M,3] (mm) posed by ``R``, ``t`` and projected with ``K``;
+    None when a point lies at or behind the camera plane (no finite box)."""
+    cam = points @ R.T + t
+    z = cam[:, 2]
+    if not np.all(np.isfinite(cam)) or np.any(z <= 1e-3):
+        return None
+    uv = cam @ K.T
+    uv = uv[:, :2] / z[:, None]
+    lo, hi = uv.min(0), uv.max(0)
+    return np.array([lo[0], lo[1], hi[0] - lo[0], hi[1] - lo[1]], np.float64)
+
+
 def surface_depth(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: int, height: int,
                   cell: int) -> tuple[np.ndarray, np.ndarray] | None:
     """A coarse z-buffer of the posed model: (depth [h,w] in mm on a grid of ``cell`` px, inf where no
@@ -112,7 +125,7 @@ def seed_points(gray: np.ndarray, K: np.ndarray, points: np.ndarray, R: np.ndarr
     h, w = gray.shape[:2]
     R = np.asarray(R, np.float64)
     t = np.asarray(t, np.float64).reshape(3)
-    box = _box(points, R, t, K)
+    box = projected_box(points, R, t, K)
     if box is None:
         return None
     area = max(box[2] * box[3], 1.0)
@@ -215,16 +228,6 @@ def propagate_pose(prev_gray: np.ndarray, gray: np.ndarray, K_prev: np.ndarray, 
     err = np.linalg.norm(proj.reshape(-1, 2) - p1[inl], axis=1)
     return Motion(R=R1, t=t1, n_flowed=int(len(p1)), n_inliers=int(len(inl)), reprojection_px=float(np.median(err)),
                   points=FlowPoints(model=model[inl], uv=p1[inl]))
-
-
-def _box(points, R, t, K):
-    cam = points @ R.T + t
-    if not np.all(np.isfinite(cam)) or np.any(cam[:, 2] <= 1.0):
-        return None
-    uv = cam @ np.asarray(K, np.float64).T
-    uv = uv[:, :2] / uv[:, 2:3]
-    lo, hi = uv.min(0), uv.max(0)
-    return np.array([lo[0], lo[1], hi[0] - lo[0], hi[1] - lo[1]])
 
 
 def occluder_masks(points: list[np.ndarray], poses: list[tuple[np.ndarray, np.ndarray]], K: np.ndarray,

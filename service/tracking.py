@@ -67,7 +67,8 @@ import numpy as np
 
 from crt6d.service.errors import DeadlineExceeded, NonFinitePose
 from crt6d.service.images import decode_image
-from crt6d.service.motion import FlowPoints, FlowSettings, Motion, occluder_masks, propagate_pose, structure_map, to_gray
+from crt6d.service.motion import (FlowPoints, FlowSettings, Motion, occluder_masks, projected_box, propagate_pose,
+                                  structure_map, to_gray)
 from crt6d.service.schemas import DetectionInput, EstimateResult, ImageInput, LostTrack, PoseResult, Timing
 
 #: a detection continues a track of its object when their boxes overlap by at least this IoU
@@ -88,19 +89,6 @@ REASONS = ("low_confidence", "left_image", "implausible", "superseded", "duplica
 
 
 # ------------------------------------------------------------------------------------------ geometry
-def projected_box(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray | None:
-    """The [x, y, w, h] box of ``points`` [M,3] (mm) posed by ``R``, ``t`` and projected with ``K``;
-    None when a point lies at or behind the camera plane (no finite box)."""
-    cam = points @ R.T + t
-    z = cam[:, 2]
-    if not np.all(np.isfinite(cam)) or np.any(z <= 1e-3):
-        return None
-    uv = cam @ K.T
-    uv = uv[:, :2] / z[:, None]
-    lo, hi = uv.min(0), uv.max(0)
-    return np.array([lo[0], lo[1], hi[0] - lo[0], hi[1] - lo[1]], np.float64)
-
-
 def iou(a: np.ndarray, b: np.ndarray) -> float:
     """Intersection over union of two [x, y, w, h] boxes."""
     x0, y0 = max(a[0], b[0]), max(a[1], b[1])
