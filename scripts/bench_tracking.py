@@ -11,7 +11,8 @@ real sequence; skipped when absent). Runs, each one gRPC stream over the sequenc
 * ``per-frame``: ground-truth boxes (``bbox_visib``) of every instance at least 10 % visible on every frame,
   no tracking, all refinement iterations (the reference);
 * ``track, N it``: ``options.track`` with ground-truth boxes only on the first frame (rendered) or on every
-  ``--real-box-every``-th frame (real), ``options.iterations`` N for the tracked poses (``--iterations``);
+  ``--real-box-every``-th frame (real), ``options.iterations`` N for every crop of the frame (``--iterations``;
+  -1 leaves it unset: tracked poses run the server's ``--track-iterations``, detections and refreshes all);
 * ``track 1 it, min conf C``: one step, ``options.track_min_confidence`` C (``--min-confidence C ...``;
   with a checkpoint that has a verification head);
 * ``track N it from the true first poses`` (``--from-truth``): as ``track, N it``, but the first frame's
@@ -128,6 +129,10 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _steps(n: int) -> str:
+    return f"{n} it" if n >= 0 else "server's it"
+
+
 def start_server(checkpoint: str | None, nice: int, flags: list[str] = ()) -> tuple[subprocess.Popen, str]:
     from crt6d.client import GrpcClient
 
@@ -165,7 +170,8 @@ def stream_run(target: str, name: str, frames: list[SeqFrame], track: bool, box_
     ``from_truth``: the first frame's detections carry their true pose as ``initial_pose``."""
     from crt6d.client import Camera, Detection, EstimateRequest, GrpcClient, Options, RigidPose
 
-    opts = Options(iterations=iterations if track else None, track=track, track_min_confidence=min_confidence)
+    opts = Options(iterations=iterations if track and iterations is not None and iterations >= 0 else None,
+                   track=track, track_min_confidence=min_confidence)
 
     def requests():
         for i, f in enumerate(frames):
@@ -290,7 +296,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="LM-O folder with real-dev, real-val and models_eval (skipped when absent)")
     p.add_argument("--real-box-every", type=int, default=10, help="real sequence: boxes on every N-th frame")
     p.add_argument("--real-frames", type=int, help="only the first N real frames (default: all 50)")
-    p.add_argument("--iterations", type=int, nargs="+", default=[1, 3], help="refinement steps per tracked frame")
+    p.add_argument("--iterations", type=int, nargs="+", default=[1, 3],
+                   help="options.iterations of the tracking frames (every crop of them); -1: unset, so tracked poses "
+                        "run the server's --track-iterations and detections and refreshes all iterations")
     p.add_argument("--min-confidence", type=float, nargs="*", default=[],
                    help="also track (1 step) with options.track_min_confidence C, for each C given")
     p.add_argument("--smoothing", type=float, nargs="*", default=[],
@@ -344,15 +352,15 @@ def main(argv: list[str] | None = None) -> int:
                 box_note = "first frame" if real_every is None else f"every {real_every}th frame"
                 if smoothing is None:
                     plan = [("per-frame, boxes every frame", False, None, None, None)]
-                    plan += [(f"track {n} it, boxes {box_note}", True, every, n, None) for n in args.iterations]
+                    plan += [(f"track {_steps(n)}, boxes {box_note}", True, every, n, None) for n in args.iterations]
                     plan += [(f"track 1 it, min conf {c:g}, boxes {box_note}", True, every, 1, c)
                              for c in args.min_confidence]
                 else:
                     plan = [(f"track 1 it, smoothing {smoothing:g}, boxes {box_note}", True, every, 1, None)]
                 plan = [(*x, False) for x in plan]
                 if args.from_truth and smoothing is None:
-                    plan += [(f"track {n} it from the true first poses, boxes {box_note}", True, every, n, None, True)
-                             for n in args.iterations]
+                    plan += [(f"track {_steps(n)} from the true first poses, boxes {box_note}", True, every, n, None,
+                              True) for n in args.iterations]
                 for name, track, box_every, it, min_conf, from_truth in plan:
                     t0 = time.perf_counter()
                     run = stream_run(target, name, frames, track, box_every, it, min_conf, from_truth)
