@@ -257,9 +257,12 @@ class TrackSet:
         for tr, p, o in zip(live, pts, occ):
             if eig is None and (tr.flow_points is None or len(tr.flow_points.uv) < self.flow.reseed_below):
                 eig = structure_map(self.prev_gray)  # once per frame, for every track that seeds points
-            m = propagate_pose(self.prev_gray, gray, self.prev_K, K, p, tr.R, tr.t,
-                               float(self.objects.diameters[tr.obj_idx]), self.flow, occluders=o,
-                               followed=tr.flow_points, structure=eig)
+            try:
+                m = propagate_pose(self.prev_gray, gray, self.prev_K, K, p, tr.R, tr.t,
+                                   float(self.objects.diameters[tr.obj_idx]), self.flow, occluders=o,
+                                   followed=tr.flow_points, structure=eig)
+            except (cv2.error, ValueError, np.linalg.LinAlgError):  # a degenerate frame: this track has no motion
+                m = None
             if m is not None:
                 out[tr.track_id] = m
         return out

@@ -134,3 +134,18 @@ def test_followed_points_carry_a_pose_over_frames():
         R, t, followed = m.R, m.t, m.points
     assert seeded == 1  # the points seeded once are followed to the end
     assert _err(R, t, *poses[-1], pts) < 0.05 * _err(*poses[0], *poses[-1], pts)
+
+
+def test_a_degenerate_frame_gives_no_motion_and_no_error():
+    from crt6d.service.tracking import Track
+
+    objects = types.SimpleNamespace(model_points=np.stack([_points()]), diameters=np.array([170.0]),
+                                    obj_ids=np.array([1]))
+    ts = TrackSet(objects, 4, motion="flow")
+    ts.tracks[1] = Track(1, 0, 1, R0, t0, np.zeros(4), 1.0, None)
+    ts.prev_gray, ts.prev_K = np.zeros((2, 2), np.uint8), K
+    assert ts.predict(np.zeros((2, 2), np.uint8), K) == {}  # a 2 x 2 frame
+    ts.prev_gray = _render(_texture(), R0, t0)
+    behind = Track(2, 0, 1, R0, -t0, np.zeros(4), 1.0, None)  # a pose behind the camera
+    ts.tracks = {2: behind}
+    assert ts.predict(_render(_texture(), R0, t0), K) == {}
