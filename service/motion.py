@@ -69,17 +69,18 @@ def projected_box(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarra
     return np.array([lo[0], lo[1], hi[0] - lo[0], hi[1] - lo[1]], np.float64)
 
 
-def surface_depth(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: int, height: int,
-                  cell: int) -> tuple[np.ndarray, np.ndarray] | None:
-    """A coarse z-buffer of the posed model: (depth [h,w] in mm on a grid of ``cell`` px, inf where no
-    surface; the grid's mask [h,w] bool), with interior holes between the sparse samples closed.
-    None when the model is not in front of the camera."""
-    cam = points @ R.T + t
+def project(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """``points`` [M,3] mm posed by (``R``, ``t``) and projected with ``K``: (uv [M,2] px, depth z [M] mm);
+    None when a point is not finite or lies less than 1 mm in front of the camera."""
+    cam = points @ np.asarray(R, np.float64).T + np.asarray(t, np.float64)
     z = cam[:, 2]
     if not np.all(np.isfinite(cam)) or np.any(z <= 1.0):
         return None
-    uv = cam @ K.T
-    uv = uv[:, :2] / z[:, None]
+    uv = cam @ np.asarray(K, np.float64).T
+    return uv[:, :2] / z[:, None], z
+
+
+def _zbuffer(uv: np.ndarray, z: np.ndarray, width: int, height: int, cell: int) -> tuple[np.ndarray, np.ndarray] | None:
     gw, gh = (width + cell - 1) // cell, (height + cell - 1) // cell
     gx = np.floor((uv[:, 0] + 0.5) / cell).astype(np.int64)
     gy = np.floor((uv[:, 1] + 0.5) / cell).astype(np.int64)
@@ -97,6 +98,20 @@ def surface_depth(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarra
     depth = np.where(filled, depth, np.where(closed, near, np.inf)).astype(np.float32)
     depth[depth >= 1e9] = np.inf
     return depth, np.isfinite(depth)
+
+
+def surface_depth(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: int, height: int,
+                  cell: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """A coarse z-buffer of the posed model: (depth [h,w] in mm on a grid of ``cell`` px, inf where no
+    surface; the grid's mask [h,w] bool), with interior holes between the sparse samples closed.
+    None when the model is not in front of the camera."""
+    proj = project(points, R, t, K)
+    return None if proj is None else _zbuffer(*proj, width, height, cell)
+
+
+def rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    """The angle (degrees) of the rotation that takes ``Ra`` [3,3] to ``Rb`` [3,3]."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1.0) / 2.0, -1.0, 1.0))))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,14 +138,14 @@ def seed_points(gray: np.ndarray, K: np.ndarray, points: np.ndarray, R: np.ndarr
     image structure (the least eigenvalue of the structure tensor, strongest first). None when fewer
     than ``settings.min_points``. ``structure``: :func:`structure_map` of ``gray``, when the caller has it."""
     h, w = gray.shape[:2]
-    R = np.asarray(R, np.float64)
-    t = np.asarray(t, np.float64).reshape(3)
-    box = projected_box(points, R, t, K)
-    if box is None:
+    proj = project(points, R, t, K)
+    if proj is None:
         return None
-    area = max(box[2] * box[3], 1.0)
+    uv, z = proj
+    extent = uv.max(0) - uv.min(0)
+    area = max(float(extent[0] * extent[1]), 1.0)
     cell = int(np.clip(round(1.5 * np.sqrt(area / max(len(points) / 2, 1))), 2, 16))
-    zb = surface_depth(points, R, t, K, w, h, cell)
+    zb = _zbuffer(uv, z, w, h, cell)
     if zb is None:
         return None
     depth, grid = zb
@@ -138,13 +153,10 @@ def seed_points(gray: np.ndarray, K: np.ndarray, points: np.ndarray, R: np.ndarr
                       interpolation=cv2.INTER_NEAREST)[:h, :w]
     if occluders is not None:
         mask[occluders] = 0
-    cam_pts = points @ R.T + t
-    uv = cam_pts @ np.asarray(K, np.float64).T
-    uv = uv[:, :2] / uv[:, 2:3]
     gx = np.clip(np.floor((uv[:, 0] + 0.5) / cell).astype(np.int64), 0, depth.shape[1] - 1)
     gy = np.clip(np.floor((uv[:, 1] + 0.5) / cell).astype(np.int64), 0, depth.shape[0] - 1)
     inside = (uv[:, 0] >= 2) & (uv[:, 0] <= w - 3) & (uv[:, 1] >= 2) & (uv[:, 1] <= h - 3)
-    visible = inside & (cam_pts[:, 2] <= depth[gy, gx] + settings.visible_tol * diameter)
+    visible = inside & (z <= depth[gy, gx] + settings.visible_tol * diameter)
     eig = structure if structure is not None else structure_map(gray)
     ix = np.clip(np.round(uv[:, 0]).astype(int), 0, w - 1)
     iy = np.clip(np.round(uv[:, 1]).astype(int), 0, h - 1)
@@ -221,8 +233,7 @@ def propagate_pose(prev_gray: np.ndarray, gray: np.ndarray, K_prev: np.ndarray, 
     t1 = tvec.reshape(3)
     if not (np.all(np.isfinite(R1)) and np.all(np.isfinite(t1))) or t1[2] <= 1.0:
         return None
-    angle = np.degrees(np.arccos(np.clip((np.trace(R.T @ R1) - 1.0) / 2.0, -1.0, 1.0)))
-    if angle > settings.max_rotation_deg or np.linalg.norm(t1 - t) > settings.max_shift_diameters * diameter:
+    if rotation_angle_deg(R, R1) > settings.max_rotation_deg or np.linalg.norm(t1 - t) > settings.max_shift_diameters * diameter:
         return None
     proj, _ = cv2.projectPoints(model[inl], rvec, tvec, np.asarray(K, np.float64), None)
     err = np.linalg.norm(proj.reshape(-1, 2) - p1[inl], axis=1)

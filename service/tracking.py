@@ -68,7 +68,7 @@ import numpy as np
 from crt6d.service.errors import DeadlineExceeded, NonFinitePose
 from crt6d.service.images import decode_image
 from crt6d.service.motion import (FlowPoints, FlowSettings, Motion, occluder_masks, projected_box, propagate_pose,
-                                  structure_map, to_gray)
+                                  rotation_angle_deg, structure_map, to_gray)
 from crt6d.service.schemas import DetectionInput, EstimateResult, ImageInput, LostTrack, PoseResult, Timing
 
 #: a detection continues a track of its object when their boxes overlap by at least this IoU
@@ -267,6 +267,11 @@ class TrackSet:
                 out[tr.track_id] = m
         return out
 
+    def grey_and_predict(self, image: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, dict[int, Motion]]:
+        """The frame's grey image and :meth:`predict` on it (one trip to a worker thread)."""
+        gray = to_gray(image)
+        return gray, self.predict(gray, K)
+
     # ------------------------------------------------------------------------------------------- plan
     def plan(self, parsed, K: np.ndarray, width: int, height: int,
              predicted: dict[int, Motion] | None = None) -> Plan:
@@ -456,8 +461,7 @@ class TrackSet:
             return None
         R = np.asarray(pose.R, np.float64).reshape(3, 3)
         t = np.asarray(pose.t, np.float64)
-        cos = np.clip((np.trace(m.R.T @ R) - 1.0) / 2.0, -1.0, 1.0)
-        if np.linalg.norm(t - m.t) > 0.1 or np.degrees(np.arccos(cos)) > 0.01:
+        if np.linalg.norm(t - m.t) > 0.1 or rotation_angle_deg(m.R, R) > 0.01:
             return None
         return m.points
 
@@ -566,8 +570,7 @@ async def run_tracked(service, request, parsed, turn: FrameTurn, tracks: TrackSe
     h, w = image.shape[:2]
     gray = predicted = None
     if tracks.motion == "flow":
-        gray = await service.offload(to_gray, image)
-        predicted = await service.offload(tracks.predict, gray, parsed.K)
+        gray, predicted = await service.offload(tracks.grey_and_predict, image, parsed.K)
     plan = tracks.plan(parsed, parsed.K, w, h, predicted)
     raw = ImageInput(raw_rgb=np.ascontiguousarray(image).reshape(-1), raw_width=w, raw_height=h)
     tasks = [asyncio.ensure_future(_run_group(service, request, parsed, plan.detections, n_det, raw)),
