@@ -199,6 +199,35 @@ def test_background_replacement_keeps_object(fixture_ds):
     assert np.abs(ia[outer] - ib[outer]).mean() > 5  # background replaced (it was black)
 
 
+def test_object_appearance_changes_only_the_object(fixture_ds):
+    from crt6d.model.data import augment as aug
+
+    rng = np.random.default_rng(5)
+    img = rng.integers(30, 220, (48, 48, 3)).astype(np.uint8)
+    alpha = np.zeros((48, 48), np.uint8)
+    alpha[10:30, 12:40] = 255
+    out = aug.object_appearance(img, alpha, np.random.default_rng(7))
+    assert out.shape == img.shape and out.dtype == np.uint8
+    assert np.array_equal(out[alpha == 0], img[alpha == 0])  # outside the mask: untouched
+    assert np.abs(out[alpha == 255].astype(int) - img[alpha == 255]).mean() > 3  # inside: restyled
+    assert np.array_equal(out, aug.object_appearance(img, alpha, np.random.default_rng(7)))  # a function of rng
+    # in a training sample: the background stays, the object's pixels change, the targets do not
+    ds, objects = fixture_ds
+    base = SampleConfig(input_size=64, augment=NO_AUG, zoom=None)
+    styled = replace(base, augment=replace(NO_AUG, p_object_appearance=1.0))
+    a, b = TrainSamples(ds, objects, base)[2], TrainSamples(ds, objects, styled)[2]
+    from crt6d.model.crop import crop_image
+
+    m = crop_image(ds[2].instances[0].load_mask_visib().astype(np.uint8) * 255, a["box"].double().numpy(), 64)
+    ia, ib = _crop_u8(a).astype(int), _crop_u8(b).astype(int)
+    assert np.abs(ia[m == 0] - ib[m == 0]).max() <= 1
+    assert np.abs(ia[m == 255] - ib[m == 255]).mean() > 3
+    for k in ("gamma", "rot6d_allo", "kp2d", "box"):
+        assert torch.equal(a[k], b[k]), k
+    with pytest.raises(ValueError, match="p_object_appearance"):
+        AugmentConfig(p_object_appearance=1.5)
+
+
 def test_determinism_and_loader(fixture_ds):
     ds, objects = fixture_ds
     cfg = SampleConfig(input_size=32, augment=replace(AugmentConfig(), p_background=0.5))

@@ -2,7 +2,8 @@
 and an explicit ``numpy.random.Generator``.
 
 Photometric (on an s x s uint8 RGB crop): :func:`color_jitter`, :func:`gaussian_blur`,
-:func:`motion_blur`, :func:`sensor_noise`. Geometric: :func:`inplane_rotation` returns the exact camera
+:func:`motion_blur`, :func:`sensor_noise`; :func:`object_appearance` changes only the pixels of the
+object itself (under its visible mask), not its outline or its surroundings. Geometric: :func:`inplane_rotation` returns the exact camera
 roll for a rotation by ``theta`` about the optical axis (the image homography ``H = K Rz K^-1`` and the new
 pose ``R' = Rz R, t' = Rz t``); the dataset warps the full image with ``H`` before cropping so every label
 stays exact. Background: :func:`procedural_background` (noise / stripes / gradients / blobs) and
@@ -26,6 +27,7 @@ __all__ = [
     "gaussian_blur",
     "inplane_rotation",
     "motion_blur",
+    "object_appearance",
     "procedural_background",
     "sensor_noise",
     "warp_homography",
@@ -43,6 +45,13 @@ class AugmentConfig:
     a share ``p_background_photo`` of the replaced backgrounds are random crops of those photos; of the
     rest, ``p_background_image`` are taken from other training images and the others are procedural.
     ``inplane_max_deg``: theta ~ U(-max, max) with probability ``p_inplane``.
+
+    ``p_object_appearance`` (off by default; ``crt6d train --object-appearance P``): the share of crops
+    whose object, under its ``mask_visib``, gets a new surface appearance (:func:`object_appearance`).
+    Pasting the renders of the objects into the real photos at the true poses (docs/training.md,
+    2026-12-24) showed that the rotation error on the photos comes mostly from the objects' own
+    surface appearance, which vertex-coloured renders do not reproduce; this teaches the network not
+    to depend on it.
     """
 
     p_color: float = 0.8
@@ -62,10 +71,11 @@ class AugmentConfig:
     p_background_image: float = 0.5
     background_dir: str | None = None
     p_background_photo: float = 0.5
+    p_object_appearance: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("p_color", "p_gaussian_blur", "p_motion_blur", "p_noise", "p_inplane",
-                     "p_background", "p_background_image", "p_background_photo"):
+                     "p_background", "p_background_image", "p_background_photo", "p_object_appearance"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"AugmentConfig.{name} must be in [0, 1], got {v}")
@@ -94,6 +104,34 @@ def color_jitter(img: np.ndarray, rng: np.random.Generator, brightness: float, c
             x = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB_FULL).astype(np.float32)
         x = np.clip(x, 0, 255)
     return (x + 0.5).astype(np.uint8)  # round
+
+
+def object_appearance(img: np.ndarray, alpha: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A new surface appearance for the object under ``alpha`` (HxW uint8, 255 = object), its outline and
+    everything outside it unchanged. Applied inside the mask, each drawn from ``rng``: a per-channel gain
+    and a tone curve (x ** gamma), a smooth multiplicative shading field (a few cells across the crop),
+    fine multiplicative texture and, half the time, one to three specular highlights. img HxWx3 uint8
+    RGB -> same shape/dtype."""
+    h, w = img.shape[:2]
+    a = alpha.astype(np.float32)[..., None] / 255.0
+    x = img.astype(np.float32) / 255.0
+    gain = rng.uniform(0.6, 1.4) * rng.uniform(0.8, 1.2, 3)
+    y = np.power(np.clip(x, 0.0, 1.0), rng.uniform(0.7, 1.5)) * gain.astype(np.float32)
+    cells = int(rng.integers(2, 7))
+    field = cv2.resize(rng.normal(0.0, 1.0, (cells, cells)).astype(np.float32), (w, h), interpolation=cv2.INTER_CUBIC)
+    y *= np.exp(rng.uniform(0.0, 0.4) * field)[..., None]
+    fine = cv2.GaussianBlur(rng.normal(0.0, 1.0, (h, w)).astype(np.float32), (0, 0), rng.uniform(0.5, 2.0))
+    y *= (1.0 + rng.uniform(0.0, 0.25) * fine / max(float(fine.std()), 1e-6))[..., None]
+    if rng.random() < 0.5:
+        ys, xs = np.nonzero(alpha > 127)
+        for _ in range(int(rng.integers(1, 4)) if len(ys) else 0):
+            j = int(rng.integers(len(ys)))
+            r = rng.uniform(1.5, max(2.0, 0.08 * max(h, w)))
+            yy, xx = np.ogrid[:h, :w]
+            blob = np.exp(-((yy - ys[j]) ** 2 + (xx - xs[j]) ** 2) / (2.0 * r * r)).astype(np.float32)
+            y += rng.uniform(0.3, 0.9) * blob[..., None]
+    out = x * (1.0 - a) + np.clip(y, 0.0, 1.0) * a
+    return (out * 255.0 + 0.5).astype(np.uint8)
 
 
 def gaussian_blur(img: np.ndarray, sigma: float) -> np.ndarray:

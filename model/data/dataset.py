@@ -17,7 +17,9 @@ Per sample (``TrainSamples.sample``), in this order:
 4. Crop with :func:`crt6d.model.crop.crop_image` to s x s; background replacement (only with a
    ``mask_visib``): the cropped mask, bilinearly resampled, is the alpha of a blend over a crop of a
    real photo (``AugmentConfig.background_dir``), a procedural background or a random region of another
-   training image.
+   training image. Object appearance (p = ``AugmentConfig.p_object_appearance``, only with a
+   ``mask_visib``): the object's own pixels get a new surface appearance (:func:`crt6d.model.data.augment.
+   object_appearance`).
 5. Photometric: colour jitter, Gaussian or motion blur, sensor noise (on the crop).
 6. Targets with :mod:`crt6d.model.geometry` (float64, then float32): ``gamma = t_to_gamma(t, box, K, s)``,
    ``rot6d_allo = matrix_to_rot6d(ego_to_allo(R, t))``, ``kp2d`` = keypoints projected with the crop K.
@@ -294,9 +296,11 @@ class TrainSamples(Dataset):
         rotate = A is not None and A.p_inplane > 0 and rng.random() < A.p_inplane
         replace_bg = (A is not None and inst.mask_visib_path is not None and A.p_background > 0
                       and rng.random() < A.p_background)
+        restyle = (A is not None and inst.mask_visib_path is not None and A.p_object_appearance > 0
+                   and rng.random() < A.p_object_appearance)
         mask = None
         aux = cfg.aux_stride > 0
-        if replace_bg or ((rotate or aux) and inst.mask_visib_path is not None):
+        if replace_bg or restyle or ((rotate or aux) and inst.mask_visib_path is not None):
             mask = self._load(("mask", inst.mask_visib_path), inst.load_mask_visib, pack=True).astype(np.uint8) * 255
 
         bbox = self._base_bbox(inst, oidx, R, t, K)  # (x0, y0, x1, y1)
@@ -328,8 +332,10 @@ class TrainSamples(Dataset):
         box = self._zoom_box(_to_xywh(bbox), rng)
 
         crop = np.ascontiguousarray(_crop(img, box, s, H)[:, :, ::-1])  # RGB
+        alpha = _crop(mask, box, s, H) if (replace_bg or restyle) else None
+        if restyle:
+            crop = aug.object_appearance(crop, alpha, rng)
         if replace_bg:
-            alpha = _crop(mask, box, s, H)
             crop = aug.composite(crop, self._background(rng, s), alpha)
         if A is not None:
             crop = self._photometric(crop, rng, A)

@@ -18,7 +18,7 @@ from crt6d.model.train.perturb import DEFAULT_NOISE
 DEFAULT_ITERS = 20000  # --iters of a new run
 
 # options a --resume may change (training only; the network and the data stay the run's)
-RESUMABLE = ("refine_from_gt", "perturb", "perturb_min_scale", "cascade_trust", "gamma_weights")
+RESUMABLE = ("refine_from_gt", "perturb", "perturb_min_scale", "cascade_trust", "gamma_weights", "object_appearance")
 
 
 class TrainConfig(BaseModel):
@@ -47,6 +47,8 @@ class TrainConfig(BaseModel):
     perturb_min_scale: float = 1.0
     cascade_trust: float = 0.0
     gamma_weights: tuple[float, float, float] = PAPER_GAMMA_WEIGHTS
+    object_appearance: float = Field(0.0, ge=0.0, le=1.0,
+                                     description="share of crops whose object gets a new surface appearance")
 
     @classmethod
     def from_args(cls, args) -> "TrainConfig":
@@ -59,7 +61,8 @@ class TrainConfig(BaseModel):
                    freeze_backbone_stages=args.freeze_backbone_stages,
                    perturb=tuple(args.perturb or DEFAULT_NOISE), perturb_min_scale=args.perturb_min_scale or 1.0,
                    cascade_trust=args.cascade_trust or 0.0,
-                   gamma_weights=tuple(args.gamma_weights or PAPER_GAMMA_WEIGHTS))
+                   gamma_weights=tuple(args.gamma_weights or PAPER_GAMMA_WEIGHTS),
+                   object_appearance=getattr(args, "object_appearance", None) or 0.0)
 
     @classmethod
     def from_stored(cls, text: str) -> "TrainConfig":
@@ -72,7 +75,7 @@ class TrainConfig(BaseModel):
     def resumed(self, args) -> "TrainConfig":
         """This run's config with the options a ``--resume`` may change, and a new ``--iters`` total
         (which stretches the schedule), taken from ``args`` where given."""
-        update = {k: getattr(args, k) for k in RESUMABLE if getattr(args, k) is not None}
+        update = {k: getattr(args, k) for k in RESUMABLE if getattr(args, k, None) is not None}
         if args.iters is not None:
             update["iters"] = args.iters
         return self.model_validate({**self.model_dump(), **update})

@@ -251,7 +251,8 @@ class Trainer:
         sample_cfg = SampleConfig(input_size=self.config.input_size, min_visib_fract=hp.min_visib,
                                   aux_stride=self.aux_stride)
         sample_cfg = dataclasses.replace(sample_cfg, augment=dataclasses.replace(
-            sample_cfg.augment, background_dir=getattr(args, "backgrounds", None)))
+            sample_cfg.augment, background_dir=getattr(args, "backgrounds", None),
+            p_object_appearance=hp.object_appearance))
         if not hp.augment:
             sample_cfg = dataclasses.replace(sample_cfg, augment=None, zoom=None)
         samples = TrainSamples(datasets, self.objects, sample_cfg, seed=hp.seed, cache_mb=args.cache_mb)
@@ -488,6 +489,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="train refiners 2..N only on crops whose input pose is within TAU x diameter in "
                          "rotation (symmetric-aware mean point distance; loss.py); default 0 = every crop; "
                          "can be changed on --resume")
+    ap.add_argument("--object-appearance", type=float, default=None, metavar="P",
+                    help="share of crops whose object, under its mask_visib, gets a new surface appearance "
+                         "(gain, tone curve, shading, texture, highlights; AugmentConfig.p_object_appearance; default 0)")
     ap.add_argument("--gamma-weights", type=float, nargs=3, default=None, metavar=("WX", "WY", "WZ"),
                     help="weights of the three components of the position loss |gamma - gamma_gt| (default "
                          "1 1 1, the paper's plain L1); WZ > 1 pulls harder on depth, which the plain L1 "
