@@ -19,7 +19,8 @@ inside its visible box the render is drawn over it). Modes:
 * ``paste-mean``: ``paste`` with each object's render shifted to the photo's mean colour under its mask.
 
 Every valid target is cropped from its ground-truth box (``crt6d eval --boxes gt``) and run through the
-inference core (the code ``crt6d serve`` runs) from the coarse pose. Printed per split and mode, at the last
+inference core (the code ``crt6d serve`` runs) from the coarse pose, or with ``--start truth`` from the exact
+true pose (``crt6d eval``'s hold figure: how many stay within 0.1 d). Printed per split and mode, at the last
 iteration unless stated: ADD(-S)@0.1d at every iteration, the median rotation error (objects without
 symmetries), the share within 30 degrees, the median |depth error| and the signed median depth error per
 object (``t_z / t_z,gt - 1``). The photos are only read, never learned from.
@@ -90,6 +91,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--split", action="append", help="split under --data (repeatable; default real-dev)")
     p.add_argument("--modes", default="photo,paste,interior,outline", help=f"comma-separated, of {', '.join(MODES)}")
     p.add_argument("--png", type=Path, help="write the first image of the first split in every mode, side by side")
+    p.add_argument("--start", choices=("coarse", "truth"), default="coarse",
+                   help="refine from the coarse pose (default) or from the exact true pose (the hold figure)")
     p.add_argument("--threads", type=int, default=2)
     args = p.parse_args(argv)
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
@@ -126,8 +129,10 @@ def main(argv: list[str] | None = None) -> int:
                 renderer.add_mesh(f"obj/{o}", read_ply(models / f"obj_{o:06d}.ply"))
         boxes = {(im.scene_id, im.im_id, inst.gt_id): inst.bbox_visib for im in st.images.values() for inst in im.instances}
         reqs = E.gt_requests(st.gts, st.valid, boxes, 0.0, 0)
+        if args.start == "truth":
+            reqs = E.init_from_noisy_gt(reqs, st.groups_gt, st.images, core.input_size, (0.0, 0.0, 0.0), 0)
         gt = {(g.scene_id, g.im_id, g.gt_id): g for gl in st.groups_gt.values() for g in gl}
-        print(f"## {split}: {len(st.images)} photos, {len(reqs)} targets", flush=True)
+        print(f"## {split}: {len(st.images)} photos, {len(reqs)} targets, from the {args.start} pose", flush=True)
         print("| mode | ADD(-S)@0.1d per iteration | rotation error, median | within 30° | depth error, median | signed depth error per object |")
         print("|---|---|---|---|---|---|")
         for mode in modes:
