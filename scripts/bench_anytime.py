@@ -71,17 +71,13 @@ def run_mode(core, crops, batch: int, until: str, deg: float, mm: float):
 
 def accuracy(outs, requests, st, objs, n_iter: int) -> list[float]:
     """ADD(-S)@0.1d (percent) per iteration; a crop that stopped keeps its last pose."""
-    from crt6d.model.eval.scoring import IndexedEstimate, add_type_metrics, pair_estimates
+    from crt6d.model.eval.scoring import add_type_metrics, pair_requests
 
     res = []
     for it in range(n_iter + 1):
-        ests = defaultdict(list)
-        for i, (o, r) in enumerate(zip(outs, requests)):
-            k = min(it, len(o.R) - 1)
-            e = IndexedEstimate(i, scene_id=r.scene_id, im_id=r.im_id, obj_id=r.obj_id, score=1.0, R=o.R[k],
-                                t=o.t[k], time=0.0)
-            ests[(r.scene_id, r.im_id, r.obj_id)].append((e, r.gt_id))
-        res.append(add_type_metrics(pair_estimates(ests, st.groups_gt, objs), objs)["overall"].get("add_s_0.1d", 0.0))
+        R = np.stack([o.R[min(it, len(o.R) - 1)] for o in outs])
+        t = np.stack([o.t[min(it, len(o.t) - 1)] for o in outs])
+        res.append(add_type_metrics(pair_requests(requests, R, t, st.groups_gt, objs), objs)["overall"].get("add_s_0.1d", 0.0))
     return res
 
 

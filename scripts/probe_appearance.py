@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -108,6 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     from crt6d.model.data.render import Renderer
     from crt6d.model.eval import metrics as M
     from crt6d.model.eval import run as E
+    from crt6d.model.eval.scoring import pair_requests
     from crt6d.model.inference import InferenceCore
 
     torch.set_num_threads(args.threads)
@@ -143,12 +143,7 @@ def main(argv: list[str] | None = None) -> int:
             T = pred.R.shape[1]
             hits = np.zeros((len(reqs), T))
             for it in range(T):
-                ests = defaultdict(list)
-                for i, r in enumerate(reqs):
-                    e = E.IndexedEstimate(i, scene_id=r.scene_id, im_id=r.im_id, obj_id=r.obj_id, score=r.score,
-                                          R=pred.R[i, it], t=pred.t[i, it], time=0.0)
-                    ests[(r.scene_id, r.im_id, r.obj_id)].append((e, r.gt_id))
-                for g, e, err in E.pair_estimates(ests, st.groups_gt, objs):
+                for g, e, err in pair_requests(reqs, pred.R[:, it], pred.t[:, it], st.groups_gt, objs):
                     if e is not None:
                         hits[e.req, it] = float(err < 0.1 * objs[g.obj_id].diameter)
             g_of = [gt[(r.scene_id, r.im_id, r.gt_id)] for r in reqs]

@@ -50,8 +50,8 @@ class AugmentConfig:
     whose object, under its ``mask_visib``, gets a new surface appearance (:func:`object_appearance`).
     Pasting the renders of the objects into the real photos at the true poses (docs/training.md,
     2026-12-24) showed that the rotation error on the photos comes mostly from the objects' own
-    surface appearance, which vertex-coloured renders do not reproduce; this teaches the network not
-    to depend on it.
+    surface appearance, which vertex-coloured renders do not reproduce; this is meant to teach the
+    network not to depend on it (a 600-step fine-tune with P = 0.5 did not yet, same record).
     """
 
     p_color: float = 0.8

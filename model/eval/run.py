@@ -67,7 +67,7 @@ from .bop_ar import GtPose, Target
 from .types import CropRequest, ObjectData, Predictions  # noqa: F401  (run.CropRequest etc. stay importable)
 
 from .scoring import (CEILING_KEYS, IndexedEstimate, add_type_metrics, bop_metrics, bop_pair_errors, error_ceilings,
-                      pair_estimates)
+                      pair_estimates, pair_requests)
 
 
 # ----------------------------------------------------------------------------------------- inputs
@@ -506,17 +506,13 @@ def hold_from_truth(core, images: dict, requests: Sequence[CropRequest], groups_
     gt = {(g.scene_id, g.im_id, g.gt_id): g for gl in groups_gt.values() for g in gl}
     per_iter = {}
     for it in range(n_it):
-        ests_gt = defaultdict(list)
         rot, dep = [], []
         for i, r in enumerate(reqs):
-            e = IndexedEstimate(i, scene_id=r.scene_id, im_id=r.im_id, obj_id=r.obj_id, score=r.score,
-                                 R=preds.R[i, it], t=preds.t[i, it], time=0.0)
-            ests_gt[(r.scene_id, r.im_id, r.obj_id)].append((e, r.gt_id))
             g = gt[(r.scene_id, r.im_id, r.gt_id)]
             if not objs[r.obj_id].symmetric:
                 rot.append(metrics.re(preds.R[i, it], g.R))
             dep.append(abs(float(preds.t[i, it][2]) / float(g.t[2]) - 1.0) * 100.0)
-        o = add_type_metrics(pair_estimates(ests_gt, groups_gt, objs), objs)["overall"]
+        o = add_type_metrics(pair_requests(reqs, preds.R[:, it], preds.t[:, it], groups_gt, objs), objs)["overall"]
         per_iter[str(it)] = {"add_s_0.1d": o.get("add_s_0.1d"), "add_s_0.05d": o.get("add_s_0.05d"),
                              "n": o.get("n", 0),
                              "median_rotation_drift_deg": round(float(np.median(rot)), 3) if rot else None,

@@ -167,6 +167,18 @@ class IndexedEstimate(Estimate):
         object.__setattr__(self, "req", req)
 
 
+def pair_requests(requests: "Sequence[CropRequest]", R: np.ndarray, t: np.ndarray, groups_gt: dict,
+                  objs: "dict[int, ObjectData]") -> list[tuple[GtPose, Estimate | None, float]]:
+    """:func:`pair_estimates` for one pose per crop request: R [N,3,3], t [N,3] mm, the request's own
+    score (the estimates' ``req`` is the request index)."""
+    ests = defaultdict(list)
+    for i, r in enumerate(requests):
+        e = IndexedEstimate(i, scene_id=r.scene_id, im_id=r.im_id, obj_id=r.obj_id, score=r.score, R=R[i], t=t[i],
+                            time=0.0)
+        ests[(r.scene_id, r.im_id, r.obj_id)].append((e, r.gt_id))
+    return pair_estimates(ests, groups_gt, objs)
+
+
 def bop_pair_errors(requests: "Sequence[CropRequest]", preds: "Predictions", gts_by_key: dict,
                     objs: dict[int, "ObjectData"], images: dict, renderer: "Callable | None",
                     taus=bop_ar.VSD_TAUS, delta=bop_ar.VSD_DELTA, progress: bool = False) -> dict:

@@ -62,7 +62,7 @@ class TrainConfig(BaseModel):
                    perturb=tuple(args.perturb or DEFAULT_NOISE), perturb_min_scale=args.perturb_min_scale or 1.0,
                    cascade_trust=args.cascade_trust or 0.0,
                    gamma_weights=tuple(args.gamma_weights or PAPER_GAMMA_WEIGHTS),
-                   object_appearance=getattr(args, "object_appearance", None) or 0.0)
+                   object_appearance=args.object_appearance or 0.0)
 
     @classmethod
     def from_stored(cls, text: str) -> "TrainConfig":
@@ -75,7 +75,7 @@ class TrainConfig(BaseModel):
     def resumed(self, args) -> "TrainConfig":
         """This run's config with the options a ``--resume`` may change, and a new ``--iters`` total
         (which stretches the schedule), taken from ``args`` where given."""
-        update = {k: getattr(args, k) for k in RESUMABLE if getattr(args, k, None) is not None}
+        update = {k: getattr(args, k) for k in RESUMABLE if getattr(args, k) is not None}
         if args.iters is not None:
             update["iters"] = args.iters
         return self.model_validate({**self.model_dump(), **update})
