@@ -294,6 +294,9 @@ def run(args, log=print) -> int:
             last_score = time.monotonic()
             while trainer.poll() is None:
                 time.sleep(10)
+                if nxt is not None and nxt.poll() is not None:  # mark the next set as soon as it is written
+                    mark_rendered(args, k + 1, nxt)
+                    nxt = None
                 ckpt = leg_dir(args, k) / "model.safetensors"
                 if args.score_every and time.monotonic() - last_score > 60 * args.score_every and ckpt.is_file():
                     score_and_log(args, k, ckpt, log)
