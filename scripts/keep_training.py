@@ -182,10 +182,13 @@ def pooled_row(summaries: dict[str, dict], comparisons: dict[str, dict]) -> dict
     return row
 
 
-def score_checkpoint(args, ckpt: Path, tag: str, log=print) -> dict | None:
-    """Scores ``ckpt`` on real-dev + real-val; None without --lmo or when a split is missing."""
-    if args.lmo is None or not all((args.lmo / s).is_dir() for s in SPLITS):
-        return None
+def scorable(args) -> bool:
+    """--lmo is given and has both splits."""
+    return args.lmo is not None and all((args.lmo / s).is_dir() for s in SPLITS)
+
+
+def score_checkpoint(args, ckpt: Path, tag: str, log=print) -> dict:
+    """Scores ``ckpt`` on real-dev + real-val (needs :func:`scorable`)."""
     from crt6d.model.eval.score import score_results
 
     out = args.run / "scores" / tag
@@ -315,15 +318,15 @@ def run(args, log=print) -> int:
 
 
 def score_and_log(args, k: int, ckpt: Path, log=print) -> None:
+    if not scorable(args):
+        log("keep_training: no --lmo real-dev/real-val: not scored")
+        return
     step = leg_step(leg_dir(args, k))
     tag = f"leg{k}_step{step}"
     snap = args.run / "scores" / tag / "model.safetensors"  # scored as it was: the leg goes on writing its own
     snap.parent.mkdir(parents=True, exist_ok=True)
     shutil.copy2(ckpt, snap)
     row = score_checkpoint(args, snap, tag, log)
-    if row is None:
-        log("keep_training: no --lmo real-dev/real-val: not scored")
-        return
     row = {"time": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M"), "leg": k, "step": step, **row}
     write_scores(args.run, row)
     log(f"keep_training: leg {k} step {step}: ADD(-S)@0.1d {row['add01']} (real-dev + real-val, {row['targets']} targets)")
